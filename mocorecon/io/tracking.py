@@ -1,0 +1,738 @@
+"""Readers and writers for motion-tracking logs and the cross-calibration (DESIGN section 5).
+
+A tracking log is a time series of marker poses ``P(t)``: 4x4 homogeneous transforms that map
+marker coordinates to device coordinates (mm). The engine only ever uses the relative motion
+``A_dev(t) = P(t) P(t_ref)^-1`` (DESIGN section 2), so a log may give poses relative to any
+fixed reference, as XPACE logs do.
+
+Formats (``read_tracking(path, format)``):
+
+``csv``
+    Header row ``time,tx,ty,tz,qw,qx,qy,qz``; then one row per sample: time (s), translation
+    (mm), unit quaternion with the scalar first. Blank lines and ``#`` comment lines are
+    skipped.
+``xpace``
+    The libXPACE log of the Moire Phase Tracking system. Line layouts::
+
+        # libXPACE log file                                  (first line, magic)
+        # ... free comment lines ...
+        @x y z ( qx qy qz ) q0                                (initial pose, once)
+        frame time_us x y z ( qx qy qz ) q0 status diff_distance diff_rotation decision
+        [n] - -.-- -.-- -.-- ( -.-- -.-- -.-- ) -.-- - -.-- -.-- -
+
+    ``status`` is ``+`` (ok), ``~`` (suspect) or ``!`` (error); ``decision`` is ``+``
+    (accept), ``-`` (reject) or ``*`` (off). The ``[n] ...`` lines mark a non-critical
+    error (``n`` errors, e.g. no marker in view). Samples with status ``!``, decision ``-`` and
+    the ``[n]`` lines are dropped and counted in :attr:`TrackingLog.n_missing`; suspect
+    samples are kept. Poses are relative to the initial pose and in scanner (device)
+    coordinates; the absolute marker pose is ``pose @ initial_pose`` (as XPaceTools composes
+    them: ``t_abs = R_rel t0 + t_rel``, ``q_abs = q_rel q0``).
+``matrices``
+    One sample per line: time (s) followed by the 16 row-major entries of the 4x4 pose
+    (whitespace- or comma-separated). ``#`` starts a comment. The pose may be affine.
+
+Every error is an :class:`~mocorecon.errors.InputError` with a one-line message of the form
+``"<file>:<line>: <cause>"``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import tempfile
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = [
+    "CSV_HEADER",
+    "TRACKING_FORMATS",
+    "TrackingLog",
+    "TrackingWarning",
+    "detect_format",
+    "read_cross_calibration",
+    "read_tracking",
+    "write_cross_calibration",
+    "write_tracking_csv",
+    "write_tracking_xpace",
+]
+
+PathLike = str | os.PathLike
+
+CSV_HEADER = ("time", "tx", "ty", "tz", "qw", "qx", "qy", "qz")
+"""Column names of the csv tracking format, in order."""
+
+TRACKING_FORMATS = ("csv", "matrices", "xpace")
+"""Tracking-log formats :func:`read_tracking` reads (besides ``"auto"``)."""
+
+XPACE_MAGIC = "# libXPACE log file"
+
+#: Quaternion norms further than this from 1 are normalised with a :class:`TrackingWarning`.
+QUATERNION_NORM_TOL = 1e-3
+#: Cross-calibration rigidity tolerance on ``R^T R - I`` (max abs) and on the last row.
+RIGID_TOL = 1e-4
+#: Tolerance on the last row ``[0, 0, 0, 1]`` of a pose in the matrices format.
+LAST_ROW_TOL = 1e-6
+
+_XPACE_STATUS = {"+": "ok", "~": "suspect", "!": "error"}
+_XPACE_DECISION = {"+": "accept", "-": "reject", "*": "off"}
+_XPACE_MISSING_RE = re.compile(r"^\[\d+\]$")
+
+
+class TrackingWarning(UserWarning):
+    """A tracking log was readable but needed a repair (e.g. quaternions normalised)."""
+
+
+@dataclass
+class TrackingLog:
+    """Marker poses over time, as read from a tracking log.
+
+    Attributes
+    ----------
+    times_s : numpy.ndarray, shape (N,), float64
+        Sample times on the log's own clock, in seconds, strictly increasing. Scanner time is
+        ``times_s + clock_offset`` (DESIGN section 2).
+    poses : numpy.ndarray, shape (N, 4, 4), float64
+        Marker pose ``P(t)``: maps marker coordinates to device coordinates, mm. For XPACE
+        logs these are the logged poses, relative to :attr:`initial_pose`.
+    format : str
+        The format the file was read as: ``"csv"``, ``"xpace"`` or ``"matrices"``.
+    source : str
+        The file the log was read from.
+    n_missing : int
+        Samples dropped because the log marks them missing or invalid (XPACE ``[n]`` lines,
+        status error, reject decision). Always 0 for csv and matrices.
+    frame_ids : numpy.ndarray, shape (N,), int64, optional
+        Tracking-system frame counters of the kept samples (XPACE only).
+    initial_pose : numpy.ndarray, shape (4, 4), float64, optional
+        XPACE initial (reference) marker pose in device coordinates, mm, from the ``@`` line.
+    """
+
+    times_s: np.ndarray
+    poses: np.ndarray
+    format: str
+    source: str
+    n_missing: int = 0
+    frame_ids: np.ndarray | None = None
+    initial_pose: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.times_s = np.asarray(self.times_s, dtype=np.float64)
+        self.poses = np.asarray(self.poses, dtype=np.float64)
+        n = self.times_s.shape[0] if self.times_s.ndim == 1 else -1
+        if n < 0 or self.poses.shape != (n, 4, 4):
+            raise InputError(
+                f"{self.source}: tracking log needs times (N,) and poses (N, 4, 4), got "
+                f"{self.times_s.shape} and {self.poses.shape}"
+            )
+        if self.frame_ids is not None:
+            self.frame_ids = np.asarray(self.frame_ids, dtype=np.int64)
+        if self.initial_pose is not None:
+            self.initial_pose = np.asarray(self.initial_pose, dtype=np.float64)
+
+    def __len__(self) -> int:
+        return int(self.times_s.shape[0])
+
+    def absolute_poses(self) -> np.ndarray:
+        """Absolute marker poses ``poses @ initial_pose``, shape (N, 4, 4), device frame, mm.
+
+        Equal to :attr:`poses` when the log has no initial pose. The relative motion
+        ``A_dev(t) = P(t) P(t_ref)^-1`` is the same for both.
+        """
+        if self.initial_pose is None:
+            return self.poses.copy()
+        return self.poses @ self.initial_pose
+
+
+# --------------------------------------------------------------------------------- helpers
+
+
+def _name(path: PathLike) -> str:
+    return os.fspath(path)
+
+
+def _read_lines(path: PathLike) -> list[str]:
+    """All lines of a text file without line terminators (CRLF or LF)."""
+    name = _name(path)
+    try:
+        with open(path, encoding="utf-8-sig", newline=None) as fh:
+            text = fh.read()
+    except FileNotFoundError:
+        raise InputError(f"{name}: file not found") from None
+    except IsADirectoryError:
+        raise InputError(f"{name}: is a directory, not a tracking log") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{name}: not a text file ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise InputError(f"{name}: cannot read ({exc.strerror})") from None
+    return text.splitlines()
+
+
+def _float(token: str, where: str, what: str) -> float:
+    try:
+        value = float(token)
+    except ValueError:
+        raise InputError(f"{where}: {what} is not a number: {token!r}") from None
+    if not math.isfinite(value):
+        raise InputError(f"{where}: {what} is not finite: {token!r}")
+    return value
+
+
+def _check_increasing(times: np.ndarray, line_nos: Sequence[int], name: str,
+                      hint: Callable[[float, float], str] | None = None) -> None:
+    """Error naming the first line whose time is not after the previous sample's time."""
+    if times.size < 2:
+        return
+    bad = np.flatnonzero(np.diff(times) <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        prev, cur = float(times[i - 1]), float(times[i])
+        kind = "duplicate" if cur == prev else "decreasing"
+        extra = hint(prev, cur) if hint is not None else ""
+        raise InputError(
+            f"{name}:{line_nos[i]}: {kind} time {cur!r} s (previous sample, line "
+            f"{line_nos[i - 1]}, at {prev!r} s); times must be strictly increasing{extra}"
+        )
+
+
+def _normalise_quaternions(q: np.ndarray, line_nos: Sequence[int], name: str) -> np.ndarray:
+    """Unit quaternions from finite ones (N, 4); zero norm is an error, a far-off norm warns."""
+    norm = np.linalg.norm(q, axis=-1)
+    zero = np.flatnonzero(norm <= 1e-12)
+    if zero.size:
+        raise InputError(f"{name}:{line_nos[int(zero[0])]}: quaternion has zero norm")
+    dev = np.abs(norm - 1.0)
+    off = np.flatnonzero(dev > QUATERNION_NORM_TOL)
+    if off.size:
+        worst = int(off[np.argmax(dev[off])])
+        warnings.warn(
+            f"{name}: {off.size} quaternion(s) deviate from unit norm by more than "
+            f"{QUATERNION_NORM_TOL:g} (worst |q| = {norm[worst]:.6g} at line {line_nos[worst]}); "
+            "normalised",
+            TrackingWarning,
+            stacklevel=4,
+        )
+    return q / norm[:, None]
+
+
+def _poses_from_quaternions(q_wxyz: np.ndarray, t_mm: np.ndarray) -> np.ndarray:
+    """Homogeneous poses (N, 4, 4) float64 from unit quaternions (N, 4) wxyz and mm (N, 3)."""
+    import torch
+
+    from ..geometry.transforms import Transform
+
+    T = Transform.from_quaternion(
+        torch.from_numpy(np.ascontiguousarray(q_wxyz, dtype=np.float64)),
+        torch.from_numpy(np.ascontiguousarray(t_mm, dtype=np.float64)),
+    )
+    poses = T.matrix.detach().cpu().numpy().astype(np.float64, copy=True)
+    poses[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
+    return poses
+
+
+def _content_lines(lines: Sequence[str]) -> Iterator[tuple[int, str]]:
+    """(1-based line number, stripped line) of the non-blank, non-comment lines."""
+    for i, raw in enumerate(lines, start=1):
+        line = raw.strip()
+        if line and not line.startswith("#"):
+            yield i, line
+
+
+def _is_csv_header(line: str) -> bool:
+    return tuple(f.strip().lower() for f in line.split(",")) == CSV_HEADER
+
+
+# --------------------------------------------------------------------------------- readers
+
+
+def detect_format(path: PathLike) -> str:
+    """Guess a tracking log's format from its first non-blank line.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The tracking log.
+
+    Returns
+    -------
+    str
+        ``"xpace"`` if that line is ``# libXPACE log file``, ``"csv"`` if it is the csv
+        header ``time,tx,ty,tz,qw,qx,qy,qz``, otherwise ``"matrices"``.
+    """
+    for raw in _read_lines(path):
+        line = raw.strip()
+        if not line:
+            continue
+        if line == XPACE_MAGIC:
+            return "xpace"
+        if _is_csv_header(line):
+            return "csv"
+        return "matrices"
+    return "matrices"
+
+
+def read_tracking(path: PathLike, format: str = "auto") -> TrackingLog:
+    """Read a tracking log.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The log file; it is opened read-only.
+    format : str
+        ``"csv"``, ``"xpace"``, ``"matrices"`` or ``"auto"`` (:func:`detect_format`).
+        Case-insensitive.
+
+    Returns
+    -------
+    TrackingLog
+        Times in seconds (log clock, float64) and marker poses ``P(t)`` (marker -> device,
+        mm), with missing samples dropped.
+
+    Raises
+    ------
+    InputError
+        Unknown format, unreadable file, or malformed content (the message names the line).
+    """
+    fmt = str(format).strip().lower()
+    if fmt == "auto":
+        fmt = detect_format(path)
+    readers = {"csv": _read_csv, "xpace": _read_xpace, "matrices": _read_matrices}
+    if fmt not in readers:
+        raise InputError(
+            f"{_name(path)}: unknown tracking format {format!r} "
+            f"(valid: auto, {', '.join(TRACKING_FORMATS)})"
+        )
+    return readers[fmt](path)
+
+
+def _read_csv(path: PathLike) -> TrackingLog:
+    name = _name(path)
+    rows = _content_lines(_read_lines(path))
+    first = next(rows, None)
+    if first is None:
+        raise InputError(f"{name}: empty file, expected the header {','.join(CSV_HEADER)}")
+    line_no, header = first
+    if not _is_csv_header(header):
+        raise InputError(
+            f"{name}:{line_no}: expected the header {','.join(CSV_HEADER)}, got {header!r}"
+        )
+    values: list[list[float]] = []
+    line_nos: list[int] = []
+    for line_no, line in rows:
+        fields = line.split(",")
+        where = f"{name}:{line_no}"
+        if len(fields) != len(CSV_HEADER):
+            raise InputError(
+                f"{where}: expected {len(CSV_HEADER)} comma-separated fields "
+                f"({','.join(CSV_HEADER)}), got {len(fields)}"
+            )
+        values.append([_float(f.strip(), where, col) for f, col in zip(fields, CSV_HEADER)])
+        line_nos.append(line_no)
+    if not values:
+        raise InputError(f"{name}: no data rows after the header")
+    data = np.asarray(values, dtype=np.float64)
+    times = data[:, 0]
+    _check_increasing(times, line_nos, name)
+    q = _normalise_quaternions(data[:, 4:8], line_nos, name)
+    poses = _poses_from_quaternions(q, data[:, 1:4])
+    return TrackingLog(times_s=times, poses=poses, format="csv", source=name, n_missing=0)
+
+
+def _parse_xpace_pose(tokens: Sequence[str], where: str) -> tuple[list[float], list[float]]:
+    """``x y z ( qx qy qz ) q0`` (9 tokens) -> (t_mm, q_wxyz)."""
+    if len(tokens) != 9 or tokens[3] != "(" or tokens[7] != ")":
+        got = " ".join(tokens)
+        raise InputError(f"{where}: expected a pose 'x y z ( qx qy qz ) q0', got {got!r}")
+    labels = ("x", "y", "z", None, "qx", "qy", "qz", None, "q0")
+    vals = {lab: _float(tok, where, lab) for tok, lab in zip(tokens, labels) if lab is not None}
+    return [vals["x"], vals["y"], vals["z"]], [vals["q0"], vals["qx"], vals["qy"], vals["qz"]]
+
+
+def _xpace_wrap_hint(prev: float, cur: float) -> str:
+    if (prev - cur) * 1e6 > 2.0**31:
+        return " (the microsecond counter may have wrapped at 2^32)"
+    return ""
+
+
+def _parse_xpace_sample(tokens: Sequence[str], where: str
+                        ) -> tuple[int, float, list[float], list[float]] | None:
+    """One XPACE data line -> (frame, time_us, t_mm, q_wxyz), or None if error or rejected."""
+    if len(tokens) not in (12, 15):
+        raise InputError(
+            f"{where}: expected 'frame time_us x y z ( qx qy qz ) q0 status diff_distance "
+            f"diff_rotation decision' (15 fields), got {len(tokens)}"
+        )
+    status = tokens[11]
+    if status not in _XPACE_STATUS:
+        raise InputError(f"{where}: unknown status {status!r} (expected one of + ~ !)")
+    decision = tokens[14] if len(tokens) == 15 else "*"
+    if decision not in _XPACE_DECISION:
+        raise InputError(f"{where}: unknown accept decision {decision!r} (expected one of + - *)")
+    if _XPACE_STATUS[status] == "error" or _XPACE_DECISION[decision] == "reject":
+        return None
+    try:
+        frame = int(tokens[0])
+    except ValueError:
+        raise InputError(f"{where}: frame number is not an integer: {tokens[0]!r}") from None
+    time_us = _float(tokens[1], where, "time_us")
+    t, q = _parse_xpace_pose(tokens[2:11], where)
+    return frame, time_us, t, q
+
+
+def _read_xpace(path: PathLike) -> TrackingLog:
+    name = _name(path)
+    lines = _read_lines(path)
+    if not lines or lines[0].strip() != XPACE_MAGIC:
+        got = lines[0].strip() if lines else ""
+        raise InputError(
+            f"{name}:1: not a libXPACE log: first line must be {XPACE_MAGIC!r}, got {got!r}"
+        )
+    initial: tuple[list[float], list[float]] | None = None
+    initial_line = 0
+    frames: list[int] = []
+    times_us: list[float] = []
+    ts: list[list[float]] = []
+    qs: list[list[float]] = []
+    line_nos: list[int] = []
+    n_missing = 0
+    content = list(_content_lines(lines))
+    last_line_no = content[-1][0] if content else 0
+    for line_no, line in content:
+        where = f"{name}:{line_no}"
+        if line.startswith("@"):
+            if initial is not None:
+                raise InputError(f"{where}: second initial pose (first at line {initial_line})")
+            if frames or n_missing:
+                raise InputError(f"{where}: initial pose after the first data line")
+            initial = _parse_xpace_pose(line[1:].split(), where)
+            initial_line = line_no
+            continue
+        tokens = line.split()
+        if _XPACE_MISSING_RE.match(tokens[0]):
+            n_missing += 1
+            continue
+        if initial is None:
+            raise InputError(
+                f"{where}: data line before the initial pose line '@x y z ( qx qy qz ) q0'"
+            )
+        try:
+            sample = _parse_xpace_sample(tokens, where)
+        except InputError as exc:
+            if line_no != last_line_no or not frames:
+                raise
+            # A log cut off while being written ends in a partial line: drop it, loudly.
+            warnings.warn(f"{exc}; dropped the truncated last line", TrackingWarning, stacklevel=3)
+            n_missing += 1
+            continue
+        if sample is None:
+            n_missing += 1
+            continue
+        frame, time_us, t, q = sample
+        frames.append(frame)
+        times_us.append(time_us)
+        ts.append(t)
+        qs.append(q)
+        line_nos.append(line_no)
+    if initial is None:
+        raise InputError(f"{name}: no initial pose line '@x y z ( qx qy qz ) q0' and no data lines")
+    if not frames:
+        raise InputError(
+            f"{name}: no valid data lines (truncated log?); {n_missing} missing sample(s)"
+        )
+    times = np.asarray(times_us, dtype=np.float64) / 1e6
+    _check_increasing(times, line_nos, name, hint=_xpace_wrap_hint)
+    q = _normalise_quaternions(np.asarray(qs, dtype=np.float64), line_nos, name)
+    poses = _poses_from_quaternions(q, np.asarray(ts, dtype=np.float64))
+    q0 = _normalise_quaternions(np.asarray([initial[1]], dtype=np.float64), [initial_line], name)
+    initial_pose = _poses_from_quaternions(q0, np.asarray([initial[0]], dtype=np.float64))[0]
+    return TrackingLog(
+        times_s=times,
+        poses=poses,
+        format="xpace",
+        source=name,
+        n_missing=n_missing,
+        frame_ids=np.asarray(frames, dtype=np.int64),
+        initial_pose=initial_pose,
+    )
+
+
+def _read_matrices(path: PathLike) -> TrackingLog:
+    name = _name(path)
+    times: list[float] = []
+    mats: list[list[float]] = []
+    line_nos: list[int] = []
+    for line_no, raw in enumerate(_read_lines(path), start=1):
+        line = raw.split("#", 1)[0].replace(",", " ").strip()
+        if not line:
+            continue
+        where = f"{name}:{line_no}"
+        tokens = line.split()
+        if len(tokens) != 17:
+            raise InputError(
+                f"{where}: expected 17 values (time and 16 row-major pose entries), "
+                f"got {len(tokens)}"
+            )
+        labels = ["time"] + [f"pose[{r},{c}]" for r in range(4) for c in range(4)]
+        vals = [_float(tok, where, lab) for tok, lab in zip(tokens, labels)]
+        last = vals[13:17]
+        if max(abs(a - b) for a, b in zip(last, (0.0, 0.0, 0.0, 1.0))) > LAST_ROW_TOL:
+            raise InputError(f"{where}: last row of the pose must be [0 0 0 1], got {last}")
+        times.append(vals[0])
+        mats.append(vals[1:])
+        line_nos.append(line_no)
+    if not times:
+        raise InputError(f"{name}: no data lines (expected time and 16 pose entries per line)")
+    t = np.asarray(times, dtype=np.float64)
+    _check_increasing(t, line_nos, name)
+    poses = np.asarray(mats, dtype=np.float64).reshape(-1, 4, 4)
+    poses[:, 3, :] = (0.0, 0.0, 0.0, 1.0)
+    return TrackingLog(times_s=t, poses=poses, format="matrices", source=name, n_missing=0)
+
+
+# ------------------------------------------------------------------------ cross-calibration
+
+
+def _validate_rigid(m: np.ndarray, origin: str, what: str = "cross-calibration") -> np.ndarray:
+    if m.shape != (4, 4):
+        raise InputError(f"{origin}: {what} must be a 4x4 matrix, got shape {m.shape}")
+    if not np.isfinite(m).all():
+        raise InputError(f"{origin}: {what} contains a non-finite value")
+    last_dev = float(np.max(np.abs(m[3] - np.array([0.0, 0.0, 0.0, 1.0]))))
+    if last_dev > RIGID_TOL:
+        raise InputError(f"{origin}: {what} last row must be [0 0 0 1], got {m[3].tolist()}")
+    R = m[:3, :3]
+    ortho_dev = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    if ortho_dev > RIGID_TOL:
+        raise InputError(
+            f"{origin}: {what} is not rigid (R^T R deviates from I by {ortho_dev:.1e})"
+        )
+    det = float(np.linalg.det(R))
+    if det < 0:
+        raise InputError(
+            f"{origin}: {what} is not rigid (rotation part is a reflection, det {det:.4g})"
+        )
+    out = m.astype(np.float64, copy=True)
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+def read_cross_calibration(source: Any, *, origin: str = "<inline>") -> np.ndarray:
+    """Read and validate the cross-calibration ``X = patient_from_device``.
+
+    Parameters
+    ----------
+    source : str, os.PathLike, nested list or numpy.ndarray
+        A path to a 4x4 text matrix (``numpy.loadtxt`` format, ``#`` comments), or the
+        matrix itself as a nested list (e.g. from YAML) or array.
+    origin : str
+        Where an inline matrix came from (e.g. ``"job.yaml: cross_calibration"``), for error
+        messages. Ignored for paths, which name themselves.
+
+    Returns
+    -------
+    numpy.ndarray, shape (4, 4), float64
+        Rigid transform mapping device coordinates to patient (LPS) coordinates, mm.
+
+    Raises
+    ------
+    InputError
+        Unreadable file, wrong shape, non-finite entries, last row not ``[0, 0, 0, 1]``, or a
+        rotation part that is not orthonormal with det +1 (tolerance 1e-4).
+    """
+    if isinstance(source, (str, os.PathLike)):
+        origin = _name(source)
+        path = Path(source)
+        if not path.is_file():
+            raise InputError(f"{origin}: cross-calibration file not found")
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # loadtxt warns on an empty file
+                m = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
+        except (ValueError, OSError, UnicodeDecodeError) as exc:
+            msg = " ".join(str(exc).split())
+            raise InputError(
+                f"{origin}: cannot parse the cross-calibration matrix ({msg})"
+            ) from None
+    else:
+        try:
+            m = np.asarray(source, dtype=np.float64)
+        except (ValueError, TypeError):
+            raise InputError(
+                f"{origin}: cross-calibration must be a 4x4 list of numbers (4 rows of 4)"
+            ) from None
+    return _validate_rigid(m, origin)
+
+
+# --------------------------------------------------------------------------------- writers
+
+
+def _atomic_write_text(path: PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def _check_series(path: PathLike, times_s: Any, q_wxyz: Any, t_mm: Any
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    name = _name(path)
+    times = np.asarray(times_s, dtype=np.float64)
+    q = np.asarray(q_wxyz, dtype=np.float64)
+    t = np.asarray(t_mm, dtype=np.float64)
+    if times.ndim != 1 or q.shape != (times.size, 4) or t.shape != (times.size, 3):
+        raise InputError(
+            f"{name}: need times (N,), quaternions (N, 4) and translations (N, 3), got "
+            f"{times.shape}, {q.shape} and {t.shape}"
+        )
+    if not (np.isfinite(times).all() and np.isfinite(q).all() and np.isfinite(t).all()):
+        raise InputError(f"{name}: cannot write non-finite times or poses")
+    if times.size > 1 and np.any(np.diff(times) <= 0):
+        raise InputError(f"{name}: times must be strictly increasing")
+    if np.any(np.linalg.norm(q, axis=-1) <= 1e-12):
+        raise InputError(f"{name}: cannot write a zero quaternion")
+    return times, q, t
+
+
+def _r(x: float) -> str:
+    """Shortest text that reads back to the same float64."""
+    return repr(float(x))
+
+
+def write_tracking_csv(path: PathLike, times_s: Any, q_wxyz: Any, t_mm: Any) -> None:
+    """Write a csv tracking log that :func:`read_tracking` reads back exactly.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Output file, written atomically.
+    times_s : array_like, shape (N,)
+        Sample times in seconds (log clock), strictly increasing.
+    q_wxyz : array_like, shape (N, 4)
+        Marker orientation (marker -> device), quaternion with the scalar first.
+    t_mm : array_like, shape (N, 3)
+        Marker position in the device frame, mm.
+    """
+    times, q, t = _check_series(path, times_s, q_wxyz, t_mm)
+    out = [",".join(CSV_HEADER)]
+    for i in range(times.size):
+        out.append(",".join(_r(v) for v in (times[i], *t[i], *q[i])))
+    _atomic_write_text(path, "\n".join(out) + "\n")
+
+
+def write_tracking_xpace(
+    path: PathLike,
+    times_s: Any,
+    q_wxyz: Any,
+    t_mm: Any,
+    *,
+    initial_pose_q: Any = None,
+    initial_pose_t: Any = None,
+    missing_every: int = 0,
+) -> None:
+    """Write a libXPACE-style log that :func:`read_tracking` reads back.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Output file, written atomically.
+    times_s : array_like, shape (N,)
+        Sample times in seconds, >= 0, strictly increasing. Written as integer microseconds,
+        so they read back rounded to 1 us.
+    q_wxyz : array_like, shape (N, 4)
+        Marker rotation relative to the initial pose, scalar first (written ``( x y z ) w``).
+    t_mm : array_like, shape (N, 3)
+        Marker translation relative to the initial pose, device (scanner) frame, mm.
+    initial_pose_q : array_like, shape (4,), optional
+        Initial marker orientation, scalar first. Default identity.
+    initial_pose_t : array_like, shape (3,), optional
+        Initial marker position, mm. Default zero.
+    missing_every : int
+        If > 0, a missing-sample line ``[1] - -.-- ...`` follows every ``missing_every``-th
+        sample (they read back as ``n_missing``). 0 writes none.
+    """
+    times, q, t = _check_series(path, times_s, q_wxyz, t_mm)
+    name = _name(path)
+    us = np.rint(times * 1e6)
+    if times.size and us[0] < 0:
+        raise InputError(f"{name}: XPACE times must be >= 0 s")
+    if us.size > 1 and np.any(np.diff(us) <= 0):
+        raise InputError(f"{name}: XPACE times must be at least 1 us apart")
+    q_init = np.asarray((1.0, 0.0, 0.0, 0.0) if initial_pose_q is None else initial_pose_q,
+                        dtype=np.float64)
+    t_init = np.asarray((0.0, 0.0, 0.0) if initial_pose_t is None else initial_pose_t,
+                        dtype=np.float64)
+    if q_init.shape != (4,) or t_init.shape != (3,):
+        raise InputError(f"{name}: initial pose needs q (4,) and t (3,), got {q_init.shape}, "
+                         f"{t_init.shape}")
+    if int(missing_every) < 0:
+        raise InputError(f"{name}: missing_every must be >= 0, got {missing_every}")
+
+    def pose(tt: np.ndarray, qq: np.ndarray) -> str:
+        return (f"{_r(tt[0])} {_r(tt[1])} {_r(tt[2])} ( {_r(qq[1])} {_r(qq[2])} {_r(qq[3])} ) "
+                f"{_r(qq[0])}")
+
+    out = [
+        XPACE_MAGIC,
+        "# frame time x_mm y_mm z_mm ( qx qy qz ) q0 status diff_distance diff_rotation "
+        "accept_decision",
+        "# the data are in scanner coordinates, see start log file for transform",
+        "# status(+ ~ !)=(ok suspect error) decision(+ - *)=(accept reject off)",
+        "# [n] - --.- ... marks a non-critical error (e.g. missing tracking data), n is the "
+        "number of errors",
+        "# pose data listed are relative to the initital pose",
+        "@" + pose(t_init, q_init),
+        "#",
+    ]
+    missing = "[1] - -.-- -.-- -.-- ( -.-- -.-- -.-- ) -.-- - -.-- -.-- -"
+    for i in range(times.size):
+        out.append(f"{i + 1} {int(us[i])} {pose(t[i], q[i])} + 0 0 *")
+        if missing_every > 0 and (i + 1) % missing_every == 0:
+            out.append(missing)
+    _atomic_write_text(path, "\n".join(out) + "\n")
+
+
+def write_cross_calibration(path: PathLike, matrix: Any) -> None:
+    """Write the cross-calibration ``X = patient_from_device`` as a 4x4 text matrix.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Output file (``numpy.loadtxt`` format with a ``#`` header), written atomically.
+    matrix : array_like, shape (4, 4)
+        Rigid transform, device -> patient (LPS) coordinates, mm. Validated like
+        :func:`read_cross_calibration`.
+    """
+    m = _validate_rigid(np.asarray(matrix, dtype=np.float64), _name(path))
+    import io
+
+    buf = io.StringIO()
+    np.savetxt(
+        buf,
+        m,
+        fmt="%.17g",
+        header="mocorecon cross-calibration X = patient_from_device (4x4, rigid, mm; "
+        "device coordinates -> patient LPS coordinates)",
+    )
+    _atomic_write_text(path, buf.getvalue())
