@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, ClassVar, Literal
 
 import numpy as np
@@ -80,9 +81,7 @@ def _motion_matrix_np(motion: Any, ndim: int) -> np.ndarray:
         mat = mat.detach().cpu().numpy()
     mat = np.asarray(mat, dtype=float)
     if mat.shape != (ndim + 1, ndim + 1):
-        raise ValueError(
-            f"motion must be a single ({ndim + 1}, {ndim + 1}) matrix here, got {mat.shape}"
-        )
+        raise ValueError(f"motion must be a single ({ndim + 1}, {ndim + 1}) matrix here, got {mat.shape}")
     last = np.zeros(ndim + 1)
     last[-1] = 1.0
     if not np.allclose(mat[-1], last, atol=1e-12):
@@ -93,10 +92,9 @@ def _motion_matrix_np(motion: Any, ndim: int) -> np.ndarray:
 def _similarity_scale(F: np.ndarray) -> float | None:
     """``s`` if ``F = s R`` with ``R`` a proper rotation and ``s > 0``, else None."""
     n = F.shape[0]
-    det = float(np.linalg.det(F))
-    if det <= 0:
+    if float(np.linalg.det(F)) <= 0:
         return None
-    s = det ** (1.0 / n)
+    s = math.sqrt(float(np.trace(F.T @ F)) / n)
     return s if np.allclose(F.T @ F, s * s * np.eye(n), rtol=0, atol=1e-12 * s * s) else None
 
 
@@ -135,7 +133,7 @@ class Ellipsoid:
     rotation: Any = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
     intensity: Any = 1.0
 
-    ndim = 3
+    ndim: ClassVar[int] = 3
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "center_mm", _float_tuple(self.center_mm, 3, "center_mm"))
@@ -215,7 +213,7 @@ class Ellipse:
     angle_rad: float = 0.0
     intensity: Any = 1.0
 
-    ndim = 2
+    ndim: ClassVar[int] = 2
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "center_mm", _float_tuple(self.center_mm, 2, "center_mm"))
@@ -293,38 +291,63 @@ def _is_complex(objs: Sequence[Shape]) -> bool:
 # --------------------------------------------------------------------------------------------
 
 _J1_SWITCH = 12.0  # power series below, Hankel asymptotic expansion above (both ~1e-12 abs)
-_J1_SERIES_TERMS = 40
-_J1_ASYMP_TERMS = 24
+
+
+def _piecewise(x2: torch.Tensor, small: torch.Tensor, f_small: Any, f_large: Any) -> torch.Tensor:
+    """``where(small, f_small(x2), f_large(x2))``, evaluating each branch only where it is used.
+
+    Both branches go through ``masked_scatter`` so that autograd stays exact and never sees a
+    value (or NaN) from the branch not taken.
+    """
+    zeros = torch.zeros_like(x2)
+    lo = zeros.masked_scatter(small, f_small(x2[small]))
+    hi = zeros.masked_scatter(~small, f_large(x2[~small]))
+    return torch.where(small, lo, hi)
+
+
+def _horner(coeffs: Sequence[float], t: torch.Tensor) -> torch.Tensor:
+    out = torch.full_like(t, coeffs[-1])
+    for c in reversed(coeffs[:-1]):
+        out = out * t + c
+    return out
+
+
+# J1(x)/x = sum_m c_m (x^2)^m with c_m = (-1/4)^m / (2 m! (m+1)!)
+_J1_SERIES = tuple((-0.25) ** m / (2.0 * math.factorial(m) * math.factorial(m + 1)) for m in range(40))
+
+
+def _hankel_coefficients(n_terms: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """``P = sum p_m x^(-2m)``, ``Q = sum q_m x^(-2m-1)`` for J1 (mu = 4)."""
+    a, coef = 1.0, []
+    for k in range(n_terms):
+        if k > 0:
+            a *= (4.0 - (2 * k - 1) ** 2) / (k * 8.0)
+        coef.append(a)
+    p = tuple((-1) ** m * coef[2 * m] for m in range(n_terms // 2))
+    q = tuple((-1) ** m * coef[2 * m + 1] for m in range(n_terms // 2))
+    return p, q
+
+
+_J1_HANKEL_P, _J1_HANKEL_Q = _hankel_coefficients(24)
+
+
+def _j1_over_x_small(x2: torch.Tensor) -> torch.Tensor:
+    return _horner(_J1_SERIES, x2)
+
+
+def _j1_over_x_large(x2: torch.Tensor) -> torch.Tensor:
+    # Hankel expansion: J1(x) = sqrt(2/(pi x)) (P cos chi - Q sin chi), chi = x - 3 pi / 4
+    x = torch.sqrt(x2)
+    w = 1.0 / x2
+    p = _horner(_J1_HANKEL_P, w)
+    q = _horner(_J1_HANKEL_Q, w) / x
+    chi = x - 0.75 * math.pi
+    return torch.sqrt(2.0 / (math.pi * x)) * (p * torch.cos(chi) - q * torch.sin(chi)) / x
 
 
 def _j1_over_x_from_sq(x2: torch.Tensor) -> torch.Tensor:
     """``J1(x) / x`` as a function of ``x^2`` (no sqrt at 0, so gradients stay finite)."""
-    small = x2 < _J1_SWITCH**2
-    # power series: J1(x)/x = sum_m (-x^2/4)^m / (2 m! (m+1)!)
-    t = -torch.where(small, x2, torch.zeros_like(x2)) / 4.0
-    term = torch.full_like(x2, 0.5)
-    series = term
-    for m in range(1, _J1_SERIES_TERMS):
-        term = term * t / (m * (m + 1))
-        series = series + term
-    # Hankel expansion: J1(x) = sqrt(2/(pi x)) (P cos chi - Q sin chi), chi = x - 3 pi / 4
-    x = torch.sqrt(torch.where(small, torch.full_like(x2, _J1_SWITCH**2), x2))
-    inv = 1.0 / x
-    p = torch.zeros_like(x)
-    q = torch.zeros_like(x)
-    a = 1.0
-    power = torch.ones_like(x)
-    for k in range(_J1_ASYMP_TERMS):
-        if k > 0:
-            a *= (4.0 - (2 * k - 1) ** 2) / (k * 8.0)
-            power = power * inv
-        if k % 2 == 0:
-            p = p + (-1) ** (k // 2) * a * power
-        else:
-            q = q + (-1) ** ((k - 1) // 2) * a * power
-    chi = x - 0.75 * math.pi
-    asym = torch.sqrt(2.0 / (math.pi * x)) * (p * torch.cos(chi) - q * torch.sin(chi)) * inv
-    return torch.where(small, series, asym)
+    return _piecewise(x2, x2 < _J1_SWITCH**2, _j1_over_x_small, _j1_over_x_large)
 
 
 def bessel_j1(x: torch.Tensor) -> torch.Tensor:
@@ -350,18 +373,18 @@ def bessel_j1(x: torch.Tensor) -> torch.Tensor:
 _BALL_SWITCH = 0.5  # series in q^2 below, closed form above
 
 
+# (sin q - q cos q) / q^3 = sum_{n>=1} (-1)^(n+1) 2n / (2n+1)! (q^2)^(n-1)
+_BALL_SERIES = tuple((-1) ** (n + 1) * 2.0 * n / math.factorial(2 * n + 1) for n in range(1, 10))
+
+
+def _ball_large(q2: torch.Tensor) -> torch.Tensor:
+    q = torch.sqrt(q2)
+    return (torch.sin(q) - q * torch.cos(q)) / (q2 * q)
+
+
 def _ball_ft_from_sq(q2: torch.Tensor) -> torch.Tensor:
     small = q2 < _BALL_SWITCH**2
-    qs2 = torch.where(small, q2, torch.zeros_like(q2))
-    # (sin q - q cos q)/q^3 = sum_{n>=1} (-1)^(n+1) 2n q^(2n-2) / (2n+1)!
-    series = torch.zeros_like(q2)
-    power = torch.ones_like(q2)
-    for n in range(1, 10):
-        series = series + ((-1) ** (n + 1) * 2 * n / math.factorial(2 * n + 1)) * power
-        power = power * qs2
-    q = torch.sqrt(torch.where(small, torch.ones_like(q2), q2))
-    closed = (torch.sin(q) - q * torch.cos(q)) / q**3
-    return 4.0 * math.pi * torch.where(small, series, closed)
+    return 4.0 * math.pi * _piecewise(q2, small, partial(_horner, _BALL_SERIES), _ball_large)
 
 
 def _disc_ft_from_sq(q2: torch.Tensor) -> torch.Tensor:
@@ -433,16 +456,14 @@ def _as_motion(motion: Any, ndim: int, like: torch.Tensor) -> torch.Tensor:
     return mat
 
 
-def _moving_frame_k(
-    k: torch.Tensor, motion: torch.Tensor | None
-) -> tuple[torch.Tensor, torch.Tensor | None]:
+def _moving_frame_k(k: torch.Tensor, motion: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
     """``(F^T k, |det F| exp(-i d.k))`` broadcast over leading dimensions."""
     if motion is None:
         return k, None
     n = k.shape[-1]
     F = motion[..., :n, :n]
     d = motion[..., :n, n]
-    k_ref = (F.transpose(-1, -2) @ k.unsqueeze(-1)).squeeze(-1)
+    k_ref = torch.einsum("...ji,...j->...i", F, k)  # F^T k
     jac = torch.linalg.det(F).abs()
     factor = jac * torch.exp(-1j * (d * k).sum(-1))
     return k_ref, factor
@@ -461,9 +482,7 @@ def _static_kspace(k: torch.Tensor, objs: Sequence[Shape], ndim: int) -> torch.T
     return out
 
 
-def analytic_kspace(
-    k: Any, objects: Shape | Sequence[Shape], *, motion: Any | None = None
-) -> torch.Tensor:
+def analytic_kspace(k: Any, objects: Shape | Sequence[Shape], *, motion: Any | None = None) -> torch.Tensor:
     """Closed-form k-space of ellipses (2D) or ellipsoids (3D), optionally moved.
 
     ``S_t(k) = |det F| exp(-i d.k) sum_e I_e |det L_e| exp(-i (F^T k).c_e) G(|L_e^T F^T k|)``
@@ -701,9 +720,7 @@ class CoilBasis:
 
     def __post_init__(self) -> None:
         self.coefficients = torch.as_tensor(self.coefficients).to(_C128)
-        self.frequencies = torch.as_tensor(self.frequencies).to(
-            device=self.coefficients.device, dtype=_F64
-        )
+        self.frequencies = torch.as_tensor(self.frequencies).to(device=self.coefficients.device, dtype=_F64)
         if self.coefficients.ndim != 2 or self.frequencies.ndim != 2:
             raise ValueError("coefficients must be (C, J) and frequencies (J, ndim)")
         if self.coefficients.shape[1] != self.frequencies.shape[0]:
@@ -851,9 +868,7 @@ class CoilBasis:
             phase0 = rng.uniform(0, 2 * np.pi)
             # FT of exp(-|u-p|^2 / 2 s^2) exp(i beta.(u-p)) is
             # prod sqrt(2 pi) s exp(-s^2 (q - beta)^2 / 2) * exp(-i q.p)
-            gauss = np.prod(
-                np.sqrt(2 * np.pi) * sigma * np.exp(-0.5 * (sigma * (freqs - beta)) ** 2), axis=1
-            )
+            gauss = np.prod(np.sqrt(2 * np.pi) * sigma * np.exp(-0.5 * (sigma * (freqs - beta)) ** 2), axis=1)
             coeffs[c] = gauss * np.exp(-1j * freqs @ centre + 1j * phase0) / np.prod(period)
         coeffs /= np.sqrt(np.sum(np.abs(coeffs.sum(axis=1)) ** 2))
         return cls(torch.from_numpy(coeffs), torch.from_numpy(freqs))
@@ -1024,9 +1039,7 @@ def shepp_logan_3d(fov_mm: float | Sequence[float]) -> list[Ellipsoid]:
     return out
 
 
-def phantom_with_features(
-    fov_mm: float | Sequence[float], ndim: int = 3
-) -> list[Ellipse] | list[Ellipsoid]:
+def phantom_with_features(fov_mm: float | Sequence[float], ndim: int = 3) -> list[Ellipse] | list[Ellipsoid]:
     """Shepp-Logan plus four small round features of decreasing size (resolution targets).
 
     The features (intensity 0.3, radii 5%, 3.5%, 2.5% and 1.5% of the unit half-FOV) sit in

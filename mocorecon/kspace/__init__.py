@@ -1,0 +1,7 @@
+"""k-space: Cartesian coordinates from encoding indices, augmented k-space per shot."""
+
+from .augmented import AugmentedKspace, augment_kspace, grid_box_mask, to_rad_per_voxel
+from .cartesian import cartesian_kspace
+
+__all__ = ["AugmentedKspace", "augment_kspace", "cartesian_kspace", "grid_box_mask",
+           "to_rad_per_voxel"]

@@ -1,0 +1,5 @@
+"""Iterative solvers."""
+
+from .cg import CGResult, cg
+
+__all__ = ["cg", "CGResult"]

@@ -1,0 +1,393 @@
+"""The ``mocorecon`` command line (nibabel style: ``main(argv=None)`` returns the exit code).
+
+Commands: ``recon``, ``batch``, ``simulate``, ``demo``, ``info``. Errors print one line
+naming the file, key or line and the cause; exit 2 for usage/config problems, 1 for data
+problems; ``--debug`` shows the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from .. import __version__
+from ..errors import ConfigError, MocoreconError
+
+log = logging.getLogger("mocorecon")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that raises ConfigError (exit 2, one line) instead of exiting."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise ConfigError(f"{self.prog}: {message}")
+
+
+class Progress:
+    """One-line progress on stderr: in place on a terminal, every few steps otherwise."""
+
+    def __init__(self, stream: Any = None, quiet: bool = False) -> None:
+        self.stream = stream or sys.stderr
+        self.quiet = quiet
+        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self._last = 0.0
+
+    def line(self, text: str, final: bool = False) -> None:
+        if self.quiet:
+            return
+        if self.tty:
+            self.stream.write("\r\033[K" + text + ("\n" if final else ""))
+        elif final or time.monotonic() - self._last > 2.0:
+            self.stream.write(text + "\n")
+            self._last = time.monotonic()
+        self.stream.flush()
+
+    def cg(self, label: str, it: int, total: int, rel: float) -> None:
+        n = 24
+        fill = int(n * it / max(total, 1))
+        self.line(f"{label}: CG [{'#' * fill}{'.' * (n - fill)}] {it}/{total} residual {rel:.2e}",
+                  final=it >= total)
+
+
+# ----------------------------------------------------------------------------------- recon
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    p.add_argument("-q", "--quiet", action="store_true", help="only errors")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+
+
+_FLAG_KEYS = {
+    "kspace": "kspace", "tracking": "tracking", "tracking_format": "tracking_format",
+    "cross_calibration": "cross_calibration", "clock_offset": "clock_offset", "out": "output",
+    "iterations": "iterations", "lambda_": "lambda", "device": "device", "backend": "backend",
+    "coil_mode": "coil_mode", "reference_time": "reference_time", "tick": "tick",
+    "kspace_sign": "kspace_sign", "motion_plot": "motion_plot", "coil_maps": "coil_maps",
+}
+
+
+def _recon_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser("recon", help="reconstruct one dataset (YAML config and/or flags)",
+                       description="Reconstruct one dataset. Flags override the config's keys.")
+    p.add_argument("config", nargs="?", type=Path, help="YAML config (optional)")
+    p.add_argument("--kspace", help="ISMRMRD HDF5 file")
+    p.add_argument("--tracking", help="motion log")
+    p.add_argument("--tracking-format", choices=["auto", "csv", "xpace", "matrices"])
+    p.add_argument("--cross-calibration", help="4x4 patient_from_device text matrix")
+    p.add_argument("--clock-offset", type=float, help="log time + offset = scanner time (s)")
+    p.add_argument("--reference-time", type=float, help="scanner time (s) of the reference pose")
+    p.add_argument("--tick", type=float, help="time-stamp tick (s), default 0.0025")
+    p.add_argument("--out", help="output NIfTI (.nii or .nii.gz)")
+    p.add_argument("--no-motion-correction", action="store_true", help="ignore the motion log")
+    p.add_argument("--iterations", type=int, help="CG iterations")
+    p.add_argument("--lambda", dest="lambda_", type=float, help="relative Tikhonov weight")
+    p.add_argument("--device", choices=["cpu", "cuda", "auto"])
+    p.add_argument("--backend", choices=["auto", "finufft", "cufinufft", "torchkbnufft"])
+    p.add_argument("--coil-mode", choices=["auto", "static", "dominant", "states"])
+    p.add_argument("--coil-maps", help="coil maps (.npy or NIfTI)")
+    p.add_argument("--kspace-sign", choices=["auto", "ismrmrd", "conjugate"])
+    p.add_argument("--complex", action="store_true", help="write complex64 instead of magnitude")
+    p.add_argument("--clamp", action="store_true", help="clamp readouts outside the log to its end poses")
+    p.add_argument("--motion-plot", help="write a PNG of the motion parameters")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override any config key")
+    _add_common(p)
+    return p
+
+
+def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+    from ..pipeline.config import parse_override
+
+    ov: dict[str, Any] = {}
+    for attr, key in _FLAG_KEYS.items():
+        v = getattr(args, attr, None)
+        if v is not None:
+            ov[key] = v
+    if getattr(args, "no_motion_correction", False):
+        ov["motion_correction"] = False
+    if getattr(args, "complex", False):
+        ov["complex"] = True
+    if getattr(args, "clamp", False):
+        ov["out_of_range"] = "clamp"
+    for item in getattr(args, "set", []) or []:
+        k, v = parse_override(item)
+        ov[k] = v
+    return ov
+
+
+def _cmd_recon(args: argparse.Namespace, progress: Progress) -> int:
+    from ..pipeline.config import _resolve, config_from_dict, load_config
+    from ..pipeline.run import reconstruct
+
+    ov = _overrides(args)
+    if args.config is not None:
+        cfg = load_config(args.config, overrides=ov)
+    else:
+        if "kspace" not in ov:
+            raise ConfigError("recon: give a CONFIG.yaml or --kspace")
+        cfg = config_from_dict({k: _resolve(k, v, Path.cwd()) for k, v in ov.items()}, source="command line")
+    t = time.perf_counter()
+    res = reconstruct(cfg, write=True, progress=progress.cg)
+    s = res.stats
+    msg = (f"wrote {res.outputs[0]} ({'x'.join(map(str, res.image.shape))}, {s['backend']}, "
+           f"{s['solver'][0]['iterations']} iterations, {time.perf_counter() - t:.1f} s)")
+    if "motion" in s:
+        m = s["motion"]
+        msg += f"; motion up to {m['max_rotation_deg']:.2f} deg / {m['max_translation_mm']:.2f} mm corrected"
+    if not args.quiet:
+        print(msg)
+    return 0
+
+
+# ----------------------------------------------------------------------------------- batch
+def _batch_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser("batch", help="run many jobs from a batch YAML",
+                       description="Run the jobs of a batch file (shared 'defaults', a list of 'jobs').")
+    p.add_argument("jobs_file", type=Path, metavar="JOBS.yaml")
+    p.add_argument("--jobs", type=int, default=1, help="jobs run in parallel (processes)")
+    p.add_argument("--resume", action="store_true", help="skip jobs whose outputs are newer than their inputs")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key in every job")
+    _add_common(p)
+    return p
+
+
+def _up_to_date(cfg: Any) -> bool:
+    out = Path(cfg.output)
+    if not out.exists():
+        return False
+    inputs = [cfg.kspace, cfg.tracking, cfg.coil_maps,
+              cfg.cross_calibration if isinstance(cfg.cross_calibration, Path) else None, Path(cfg.source)
+              if Path(cfg.source.split(":")[0]).exists() else None]
+    newest = max((Path(p).stat().st_mtime for p in inputs if p is not None and Path(p).exists()), default=0.0)
+    return out.stat().st_mtime > newest
+
+
+def _run_job(cfg: Any) -> tuple[str, str]:
+    """Run one job in a worker; returns (status, detail)."""
+    from ..pipeline.run import reconstruct
+
+    try:
+        res = reconstruct(cfg, write=True)
+        return "ok", str(res.outputs[0])
+    except MocoreconError as exc:
+        return "failed", str(exc)
+    except Exception as exc:  # noqa: BLE001 - a batch reports every failure and goes on
+        return "failed", f"{type(exc).__name__}: {exc}"
+
+
+def _cmd_batch(args: argparse.Namespace, progress: Progress) -> int:
+    from ..pipeline.config import parse_override
+    from ..pipeline.run import reconstruct
+
+    ov = dict(parse_override(s) for s in args.set)
+    jobs = __import__("mocorecon.pipeline.config", fromlist=["load_batch"]).load_batch(args.jobs_file, ov)
+    results: list[tuple[str, str, str]] = []
+    todo = []
+    for job in jobs:
+        if job.config is None:
+            results.append((job.name, "failed", job.error or "invalid job"))
+        elif args.resume and _up_to_date(job.config):
+            results.append((job.name, "skipped", f"{job.config.output} is up to date"))
+        else:
+            todo.append(job)
+    n = len(jobs)
+
+    def bar(done: int) -> None:
+        fill = int(20 * done / max(n, 1))
+        progress.line(f"batch [{'#' * fill}{'.' * (20 - fill)}] {done}/{n} jobs", final=done == n)
+
+    done = len(results)
+    bar(done)
+    if args.jobs > 1 and len(todo) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+            futures = {job.name: pool.submit(_run_job, job.config) for job in todo}
+            for name, fut in futures.items():
+                status, detail = fut.result()
+                results.append((name, status, detail))
+                done += 1
+                bar(done)
+    else:
+        for job in todo:
+            label = f"[{job.name}]"
+            try:
+                res = reconstruct(job.config, write=True,
+                                  progress=lambda s, it, tot, rel, label=label: progress.cg(f"{label} {s}", it, tot, rel))
+                results.append((job.name, "ok", str(res.outputs[0])))
+            except MocoreconError as exc:
+                results.append((job.name, "failed", str(exc)))
+            except Exception as exc:  # noqa: BLE001 - keep going, report it
+                if args.debug:
+                    traceback.print_exc()
+                results.append((job.name, "failed", f"{type(exc).__name__}: {exc}"))
+            done += 1
+            bar(done)
+    order = {job.name: i for i, job in enumerate(jobs)}
+    results.sort(key=lambda r: order.get(r[0], 0))
+    width = max(len(r[0]) for r in results)
+    print(f"{'job':<{width}}  status   detail")
+    for name, status, detail in results:
+        print(f"{name:<{width}}  {status:<7}  {detail}")
+    failed = [r for r in results if r[1] == "failed"]
+    print(f"{n - len(failed)} of {n} jobs ok" + (f", {len(failed)} failed: " + ", ".join(r[0] for r in failed)
+                                                  if failed else ""))
+    return 1 if failed else 0
+
+
+# ------------------------------------------------------------------------ simulate / demo / info
+def _simulate_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser("simulate", help="write a realistic simulated dataset",
+                       description="Write an ISMRMRD file with analytic k-space, a tracking log, the "
+                                   "cross-calibration, the ground truth and a ready config.")
+    p.add_argument("outdir", type=Path)
+    p.add_argument("--scenario", choices=["default", "paper"], default="default")
+    p.add_argument("--matrix", type=int, nargs=3, metavar=("NR", "NP", "NS"))
+    p.add_argument("--coils", type=int, default=8)
+    p.add_argument("--motion", choices=["nod", "drift", "step", "random", "none"], default="nod")
+    p.add_argument("--tracking-format", choices=["csv", "xpace"], default="csv")
+    p.add_argument("--seed", type=int, default=0)
+    _add_common(p)
+    return p
+
+
+def _cmd_simulate(args: argparse.Namespace, progress: Progress) -> int:
+    from ..pipeline.simulate import simulate
+
+    kw: dict[str, Any] = dict(scenario=args.scenario, n_coils=args.coils, motion=args.motion,
+                              tracking_format=args.tracking_format, seed=args.seed,
+                              progress=(None if args.quiet else (lambda s: progress.line(s, final=True))))
+    if args.matrix:
+        kw["matrix"] = tuple(args.matrix)
+    res = simulate(args.outdir, **kw)
+    if not args.quiet:
+        print(f"wrote simulated dataset to {args.outdir}: run  mocorecon recon {res.config}")
+    return 0
+
+
+def _demo_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser("demo", help="simulate, reconstruct with and without correction, compare",
+                       description="Simulate a moving phantom, reconstruct it motion-free, uncorrected and "
+                                   "corrected, print NRMSE/SSIM against the truth and write a comparison PNG.")
+    p.add_argument("outdir", nargs="?", type=Path, default=Path("mocorecon_demo"))
+    p.add_argument("--iterations", type=int, default=15)
+    p.add_argument("--device", choices=["cpu", "cuda", "auto"], default="cpu")
+    p.add_argument("--scenario", choices=["default", "paper"], default="default")
+    _add_common(p)
+    return p
+
+
+def _cmd_demo(args: argparse.Namespace, progress: Progress) -> int:
+    from ..pipeline.demo import run_demo
+
+    run_demo(args.outdir, iterations=args.iterations, device=args.device, scenario=args.scenario,
+             progress=progress, quiet=args.quiet)
+    return 0
+
+
+def _info_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser("info", help="summarise an ISMRMRD file or a tracking log")
+    p.add_argument("file", type=Path)
+    p.add_argument("--tick", type=float, default=2.5e-3)
+    _add_common(p)
+    return p
+
+
+def _cmd_info(args: argparse.Namespace, progress: Progress) -> int:
+    from ..errors import InputError
+
+    path = args.file
+    if not path.exists():
+        raise InputError(f"{path}: file not found")
+    with open(path, "rb") as f:
+        magic = f.read(8)
+    if magic == b"\x89HDF\r\n\x1a\n":
+        from ..io.ismrmrd import summarize_ismrmrd
+
+        print(summarize_ismrmrd(str(path), tick_s=args.tick))
+        return 0
+    from ..io.tracking import read_tracking
+
+    tl = read_tracking(str(path), "auto")
+    import numpy as np
+    import torch
+
+    from ..motion.readout_motion import motion_summary
+
+    P = torch.from_numpy(tl.poses)
+    rel = P @ torch.linalg.inv(P[:1])
+    m = motion_summary(rel)
+    dt = np.diff(tl.times_s)
+    print(f"{path}: tracking log, format {tl.format}\n"
+          f"  samples: {len(tl)} (missing {tl.n_missing})\n"
+          f"  time span: {tl.times_s[0]:.3f} .. {tl.times_s[-1]:.3f} s (log clock), "
+          f"{tl.times_s[-1] - tl.times_s[0]:.2f} s, median rate {1 / np.median(dt) if dt.size else 0:.1f} Hz\n"
+          f"  motion relative to the first pose (device frame): up to {m['max_rotation_deg']:.3f} deg, "
+          f"{m['max_translation_mm']:.3f} mm")
+    return 0
+
+
+# ------------------------------------------------------------------------------------ main
+_COMMANDS: dict[str, tuple[Callable[[Any], argparse.ArgumentParser], Callable[..., int]]] = {
+    "recon": (_recon_parser, _cmd_recon),
+    "batch": (_batch_parser, _cmd_batch),
+    "simulate": (_simulate_parser, _cmd_simulate),
+    "demo": (_demo_parser, _cmd_demo),
+    "info": (_info_parser, _cmd_info),
+}
+
+
+def _get_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="mocorecon", description="Retrospective motion-corrected MRI reconstruction.")
+    p.add_argument("--version", action="version", version=f"mocorecon {__version__}")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
+    for make, _ in _COMMANDS.values():
+        make(sub)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit status (0 ok, 1 data problem, 2 usage/config problem)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    try:
+        args = _get_parser().parse_args(argv)
+    except ConfigError as exc:
+        print(f"mocorecon: error: {exc}", file=sys.stderr)
+        return 2
+    except SystemExit as exc:  # --help / --version
+        return int(exc.code or 0)
+    if args.command is None:
+        _get_parser().print_help(sys.stderr)
+        return 2
+    level = logging.ERROR if args.quiet else (logging.DEBUG if args.verbose > 1 else
+                                             logging.INFO if args.verbose == 1 else logging.WARNING)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", force=True)
+    logging.captureWarnings(True)
+    progress = Progress(quiet=args.quiet)
+    try:
+        return _COMMANDS[args.command][1](args, progress)
+    except MocoreconError as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"mocorecon: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("mocorecon: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - one line unless --debug
+        if debug:
+            traceback.print_exc()
+        print(f"mocorecon: error: {type(exc).__name__}: {exc} (run with --debug for the traceback)",
+              file=sys.stderr)
+        return 1
+    finally:
+        logging.captureWarnings(False)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

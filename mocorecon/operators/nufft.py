@@ -1,0 +1,259 @@
+"""Non-uniform FFT operator over pluggable backends.
+
+Semantics (identical on every backend, no scaling): for an image ``x`` on a grid of size
+``N`` (fftshift convention: index ``N//2`` is the centre) and sample positions ``omega`` in
+rad/voxel,
+
+    forward:  y_j = sum_n x[n] exp(-i omega_j . (n - N//2))
+    adjoint:  x[n] = sum_j y_j exp(+i omega_j . (n - N//2))
+
+Backends: ``"finufft"`` (CPU, fast; the default where installed), ``"cufinufft"`` (CUDA, where
+installed), ``"torchkbnufft"`` (pure PyTorch reference, any device). ``"auto"`` picks the
+fastest one available for the device.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..errors import ConfigError
+from .base import LinearOperator
+
+__all__ = ["NUFFT", "available_backends", "resolve_backend", "BACKENDS"]
+
+BACKENDS = ("auto", "finufft", "cufinufft", "torchkbnufft")
+
+
+def _has(module: str) -> bool:
+    return importlib.util.find_spec(module) is not None
+
+
+def available_backends(device: torch.device | str = "cpu") -> list[str]:
+    """Backends usable on ``device``, fastest first."""
+    dev = torch.device(device)
+    out = []
+    if dev.type == "cpu" and _has("finufft"):
+        out.append("finufft")
+    if dev.type == "cuda" and _has("cufinufft"):
+        out.append("cufinufft")
+    if _has("torchkbnufft"):
+        out.append("torchkbnufft")
+    return out
+
+
+def resolve_backend(backend: str, device: torch.device | str = "cpu") -> str:
+    """Turn ``"auto"`` into a concrete backend and check that the choice works on ``device``."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"nufft backend {backend!r}: choose one of {', '.join(BACKENDS)}")
+    avail = available_backends(device)
+    if backend == "auto":
+        if not avail:
+            raise ConfigError("no NUFFT backend installed (need finufft or torchkbnufft)")
+        return avail[0]
+    if backend not in avail:
+        raise ConfigError(f"nufft backend {backend!r} is not available on device "
+                          f"{torch.device(device)} (available: {', '.join(avail) or 'none'})")
+    return backend
+
+
+def _real_dtype(dtype: torch.dtype) -> torch.dtype:
+    return torch.float64 if dtype == torch.complex128 else torch.float32
+
+
+class _FinufftPlans:
+    """finufft plans for one set of points, cached by (type, number of transforms)."""
+
+    def __init__(self, im_size: tuple[int, ...], omega: Tensor, eps: float, dtype: torch.dtype):
+        import finufft
+
+        self._finufft = finufft
+        self.im_size = im_size
+        self.eps = eps
+        self.np_complex = np.complex128 if dtype == torch.complex128 else np.complex64
+        real = np.float64 if dtype == torch.complex128 else np.float32
+        self.points = [np.ascontiguousarray(o, dtype=real) for o in omega.detach().cpu().numpy()]
+        self._plans: dict[tuple[int, int], Any] = {}
+        # Threads cost more than they bring on tiny problems (milliseconds per call).
+        small = len(self.points[0]) * math.prod(im_size) < 2e6
+        self._opts: dict[str, Any] = {"nthreads": 1} if small else {}
+
+    def plan(self, nufft_type: int, n_trans: int) -> Any:
+        key = (nufft_type, n_trans)
+        if key not in self._plans:
+            p = self._finufft.Plan(nufft_type, self.im_size, n_trans=n_trans, eps=self.eps,
+                                   isign=-1 if nufft_type == 2 else 1,
+                                   dtype="complex128" if self.np_complex == np.complex128
+                                   else "complex64", **self._opts)
+            p.setpts(*self.points)
+            self._plans[key] = p
+        return self._plans[key]
+
+    def type2(self, x: np.ndarray) -> np.ndarray:
+        """(B, *im_size) -> (B, K)"""
+        out = self.plan(2, x.shape[0]).execute(np.ascontiguousarray(x, dtype=self.np_complex))
+        return out.reshape(x.shape[0], -1)
+
+    def type1(self, y: np.ndarray) -> np.ndarray:
+        """(B, K) -> (B, *im_size)"""
+        out = self.plan(1, y.shape[0]).execute(np.ascontiguousarray(y, dtype=self.np_complex))
+        return out.reshape(y.shape[0], *self.im_size)
+
+
+class _FinufftForward(torch.autograd.Function):
+    """Type-2 NUFFT on the CPU; the backward pass is the exact adjoint (type 1)."""
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, plans: _FinufftPlans) -> Tensor:  # type: ignore[override]
+        ctx.plans = plans
+        return torch.from_numpy(plans.type2(x.detach().cpu().numpy())).to(x.device)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None]:  # type: ignore[override]
+        return _FinufftAdjoint.apply(grad, ctx.plans), None
+
+
+class _FinufftAdjoint(torch.autograd.Function):
+    """Type-1 NUFFT on the CPU; the backward pass is the exact adjoint (type 2)."""
+
+    @staticmethod
+    def forward(ctx: Any, y: Tensor, plans: _FinufftPlans) -> Tensor:  # type: ignore[override]
+        ctx.plans = plans
+        return torch.from_numpy(plans.type1(y.detach().cpu().numpy())).to(y.device)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None]:  # type: ignore[override]
+        return _FinufftForward.apply(grad, ctx.plans), None
+
+
+class _CufinufftPlans:  # pragma: no cover - needs a GPU with cufinufft
+    def __init__(self, im_size: tuple[int, ...], omega: Tensor, eps: float, dtype: torch.dtype):
+        import cufinufft
+
+        self._cufinufft = cufinufft
+        self.im_size = im_size
+        self.eps = eps
+        self.dtype = dtype
+        self.points = [o.contiguous().to(_real_dtype(dtype)) for o in omega.detach()]
+        self._plans: dict[tuple[int, int], Any] = {}
+
+    def plan(self, nufft_type: int, n_trans: int) -> Any:
+        key = (nufft_type, n_trans)
+        if key not in self._plans:
+            p = self._cufinufft.Plan(nufft_type, self.im_size, n_trans=n_trans, eps=self.eps,
+                                     isign=-1 if nufft_type == 2 else 1,
+                                     dtype="complex128" if self.dtype == torch.complex128
+                                     else "complex64")
+            p.setpts(*self.points)
+            self._plans[key] = p
+        return self._plans[key]
+
+    def type2(self, x: Tensor) -> Tensor:
+        out = self.plan(2, x.shape[0]).execute(x.contiguous().to(self.dtype))
+        return torch.as_tensor(out, device=x.device).reshape(x.shape[0], -1)
+
+    def type1(self, y: Tensor) -> Tensor:
+        out = self.plan(1, y.shape[0]).execute(y.contiguous().to(self.dtype))
+        return torch.as_tensor(out, device=y.device).reshape(y.shape[0], *self.im_size)
+
+
+class _CufinufftForward(torch.autograd.Function):  # pragma: no cover - needs a GPU
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, plans: _CufinufftPlans) -> Tensor:  # type: ignore[override]
+        ctx.plans = plans
+        return plans.type2(x.detach())
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None]:  # type: ignore[override]
+        return _CufinufftAdjoint.apply(grad, ctx.plans), None
+
+
+class _CufinufftAdjoint(torch.autograd.Function):  # pragma: no cover - needs a GPU
+    @staticmethod
+    def forward(ctx: Any, y: Tensor, plans: _CufinufftPlans) -> Tensor:  # type: ignore[override]
+        ctx.plans = plans
+        return plans.type1(y.detach())
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None]:  # type: ignore[override]
+        return _CufinufftForward.apply(grad, ctx.plans), None
+
+
+class NUFFT(LinearOperator):
+    """Non-uniform FFT (type 2 forward, type 1 adjoint) at fixed sample positions.
+
+    Parameters
+    ----------
+    im_size : sequence of int
+        Grid size ``N`` (2 or 3 dimensions), fftshift convention.
+    omega : Tensor, shape (ndim, K)
+        Sample positions in rad/voxel, inside ``[-pi, pi]``.
+    backend : str
+        ``"auto"``, ``"finufft"``, ``"cufinufft"`` or ``"torchkbnufft"``.
+    eps : float
+        Requested accuracy for the finufft backends.
+    dtype : torch.dtype
+        ``torch.complex64`` (default) or ``torch.complex128``.
+
+    Input ``(..., *im_size)`` complex; output ``(..., K)``. Leading dimensions are batched
+    (for example coils) in one call.
+    """
+
+    def __init__(self, im_size: Sequence[int], omega: Tensor, *, backend: str = "auto",
+                 eps: float = 1e-6, dtype: torch.dtype = torch.complex64) -> None:
+        im_size = tuple(int(n) for n in im_size)
+        if omega.ndim != 2 or omega.shape[0] != len(im_size):
+            raise ValueError(f"omega must have shape ({len(im_size)}, K), got {tuple(omega.shape)}")
+        super().__init__(im_size, (omega.shape[1],))
+        self.im_size = im_size
+        self.dtype = dtype
+        self.backend = resolve_backend(backend, omega.device)
+        self.register_buffer("omega", omega.to(_real_dtype(dtype)), persistent=False)
+        if self.backend == "finufft":
+            self._plans: Any = _FinufftPlans(im_size, self.omega, eps, dtype)
+        elif self.backend == "cufinufft":  # pragma: no cover - needs a GPU
+            self._plans = _CufinufftPlans(im_size, self.omega, eps, dtype)
+        else:
+            import torchkbnufft as tkbn
+
+            self._kb_forward = tkbn.KbNufft(im_size=im_size, dtype=dtype).to(omega.device)
+            self._kb_adjoint = tkbn.KbNufftAdjoint(im_size=im_size, dtype=dtype).to(omega.device)
+
+    @property
+    def n_samples(self) -> int:
+        return self.oshape[0]
+
+    def forward(self, x: Tensor) -> Tensor:
+        lead = x.shape[: x.ndim - len(self.im_size)]
+        if self.n_samples == 0 or math.prod(lead) == 0:
+            return x.new_zeros((*lead, self.n_samples), dtype=self.dtype)
+        xb = x.reshape(math.prod(lead), *self.im_size).to(self.dtype)
+        if self.backend == "finufft":
+            y = _FinufftForward.apply(xb, self._plans)
+        elif self.backend == "cufinufft":  # pragma: no cover
+            y = _CufinufftForward.apply(xb, self._plans)
+        else:
+            y = self._kb_forward(xb[:, None], self.omega)[:, 0]
+        return y.reshape(*lead, self.n_samples)
+
+    def adjoint(self, y: Tensor) -> Tensor:
+        lead = y.shape[:-1]
+        if self.n_samples == 0 or math.prod(lead) == 0:
+            return y.new_zeros((*lead, *self.im_size), dtype=self.dtype)
+        yb = y.reshape(math.prod(lead), self.n_samples).to(self.dtype)
+        if self.backend == "finufft":
+            x = _FinufftAdjoint.apply(yb, self._plans)
+        elif self.backend == "cufinufft":  # pragma: no cover
+            x = _CufinufftAdjoint.apply(yb, self._plans)
+        else:
+            x = self._kb_adjoint(yb[:, None], self.omega)[:, 0]
+        return x.reshape(*lead, *self.im_size)
+
+    def extra_repr(self) -> str:
+        return f"im_size={self.im_size}, n_samples={self.n_samples}, backend={self.backend!r}"

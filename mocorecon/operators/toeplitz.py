@@ -1,0 +1,125 @@
+"""Toeplitz normal operator: ``F^H W F`` as a convolution on the 2x grid (DESIGN section 3).
+
+For sample positions ``omega`` (rad/voxel) and weights ``w``, ``F^H W F x`` is the linear
+convolution of ``x`` with ``K[m] = sum_j w_j exp(+i omega_j . m)``, ``m`` in ``[-N, N-1]``.
+Embedding it in a circular convolution on the ``2N`` grid makes it two FFTs per coil. Without autograd, the padded
+input and the spectrum live in buffers that are reused across calls and the FFTs run in
+place, which keeps an iteration within about 1.3x of two bare FFTs per coil.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from .base import LinearOperator
+from .nufft import NUFFT
+
+__all__ = ["toeplitz_kernel", "ToeplitzNormal"]
+
+
+def toeplitz_kernel(omega: Tensor, im_size: Sequence[int], weights: Tensor | None = None, *,
+                    backend: str = "auto", dtype: torch.dtype = torch.complex64) -> Tensor:
+    """The FFT of the Toeplitz kernel on the 2x grid.
+
+    Parameters
+    ----------
+    omega : Tensor, shape (ndim, K)
+        Sample positions, rad/voxel (the rotated positions; translations do not enter).
+    im_size : sequence of int
+        Image grid ``N``.
+    weights : Tensor, shape (K,), optional
+        Real sample weights (default: ones).
+
+    Returns
+    -------
+    Tensor, shape (*2N), complex
+        ``fft(ifftshift(K))``, ready for :class:`ToeplitzNormal`.
+    """
+    im_size = tuple(int(n) for n in im_size)
+    grid2 = tuple(2 * n for n in im_size)
+    w = torch.ones(omega.shape[1], dtype=dtype, device=omega.device) if weights is None \
+        else weights.to(dtype)
+    K = NUFFT(grid2, omega, backend=backend, dtype=dtype).adjoint(w)  # index m + N holds K[m]
+    K = torch.fft.ifftshift(K)
+    return torch.fft.fftn(K)
+
+
+class ToeplitzNormal(LinearOperator):
+    """``E^H E x = sum_s sum_c C_sc^H T_s C_sc x`` with two FFTs per coil and state.
+
+    Parameters
+    ----------
+    kernels : Tensor, shape (S, *2N)
+        Kernel FFTs from :func:`toeplitz_kernel`, one per motion state.
+    maps : Tensor, shape (S, C, *N)
+        Coil sensitivities per motion state.
+    coil_chunk : int
+        Coils processed together (bounds memory on large grids).
+    """
+
+    def __init__(self, kernels: Tensor, maps: Tensor, *, coil_chunk: int = 8) -> None:
+        im_size = tuple(maps.shape[2:])
+        super().__init__(im_size, im_size)
+        self.im_size = im_size
+        self.coil_chunk = coil_chunk
+        self.register_buffer("kernels", kernels, persistent=False)
+        self.register_buffer("maps", maps, persistent=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        if torch.is_grad_enabled() and (x.requires_grad or self.maps.requires_grad):
+            return self._forward_autograd(x)
+        lead = x.shape[: x.ndim - len(self.im_size)]
+        xb = x.reshape(-1, *self.im_size)
+        out = torch.stack([self._forward_workspace(v) for v in xb])
+        return out.reshape(*lead, *self.im_size)
+
+    def _workspace(self, n: int, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
+        """Zero-padded input buffer and FFT buffer, (n, *2N), reused across calls."""
+        ws = getattr(self, "_ws", None)
+        if ws is None or ws[0].shape[0] != n or ws[0].dtype != dtype or ws[0].device != device:
+            grid2 = tuple(2 * m for m in self.im_size)
+            pad = torch.zeros(n, *grid2, dtype=dtype, device=device)
+            ws = (pad, torch.empty_like(pad))
+            self._ws = ws
+        return ws
+
+    def _forward_workspace(self, x: Tensor) -> Tensor:
+        """One image (*N): buffers are reused and FFTs run in place (no autograd)."""
+        nd = len(self.im_size)
+        dims = tuple(range(-nd, 0))
+        crop = (slice(None),) + tuple(slice(0, m) for m in self.im_size)
+        out = torch.zeros_like(x)
+        chunk = min(self.coil_chunk, self.maps.shape[1])
+        pad, spec = self._workspace(chunk, x.dtype, x.device)
+        for s in range(self.maps.shape[0]):
+            kern = self.kernels[s]
+            for c0 in range(0, self.maps.shape[1], chunk):
+                m = self.maps[s, c0 : c0 + chunk]
+                c = m.shape[0]
+                torch.mul(m, x, out=pad[crop][:c])
+                if c < chunk:
+                    pad[c:].zero_()
+                torch.fft.fftn(pad, dim=dims, out=spec)
+                spec.mul_(kern)
+                torch.fft.ifftn(spec, dim=dims, out=spec)
+                out += (spec[crop][:c] * m.conj()).sum(0)
+        return out
+
+    def _forward_autograd(self, x: Tensor) -> Tensor:
+        nd = len(self.im_size)
+        dims = tuple(range(-nd, 0))
+        grid2 = tuple(2 * m for m in self.im_size)
+        crop = (Ellipsis,) + tuple(slice(0, m) for m in self.im_size)
+        out = torch.zeros_like(x)
+        for s in range(self.maps.shape[0]):
+            m = self.maps[s]
+            xc = x.unsqueeze(-nd - 1) * m  # (..., C, *N)
+            y = torch.fft.ifftn(torch.fft.fftn(xc, s=grid2, dim=dims) * self.kernels[s], dim=dims)[crop]
+            out = out + (y * m.conj()).sum(-nd - 1)
+        return out
+
+    def adjoint(self, y: Tensor) -> Tensor:
+        return self.forward(y)  # self-adjoint
