@@ -120,21 +120,24 @@ def _check_inputs(cfg: ReconConfig, write: bool) -> None:
             raise InputError(f"{folder}: output folder is not writable")
 
 
-def _prewhiten(raw: RawData) -> tuple[np.ndarray, bool]:
-    """Whiten coils with the noise covariance ``Psi = n^H n / M``: ``y <- L^-1 y``."""
+def _prewhiten(raw: RawData) -> tuple[np.ndarray, np.ndarray | None]:
+    """Whiten coils with the noise covariance ``Psi = E[n n^H] = L L^H``: ``y <- L^-1 y``.
+
+    Returns the whitened k-space and ``L^-1`` (None when there is too little noise data).
+    """
     if raw.noise is None or raw.noise.shape[0] < 2 * raw.n_coils:
-        return raw.kspace, False
+        return raw.kspace, None
     n = torch.from_numpy(raw.noise.astype(np.complex128))
-    psi = (n.conj().T @ n).T / n.shape[0]  # (C, C) = E[n n^H]
+    psi = (n.conj().T @ n).T / n.shape[0]
     try:
         L = torch.linalg.cholesky(psi)
     except RuntimeError:
         warnings.warn(f"{raw.source}: noise covariance is not positive definite; not pre-whitening",
                       UserWarning, stacklevel=3)
-        return raw.kspace, False
+        return raw.kspace, None
     Linv = torch.linalg.inv(L).to(torch.complex64)
     y = torch.einsum("ij,rjs->ris", Linv, torch.from_numpy(raw.kspace))
-    return y.numpy(), True
+    return y.numpy(), Linv.numpy()
 
 
 def _load_maps(cfg: ReconConfig, n_coils: int) -> np.ndarray | None:
@@ -229,7 +232,9 @@ def reconstruct(config: ReconConfig, *, write: bool = False,
                                 clock_offset_s=cfg.clock_offset, reference_time_s=cfg.reference_time,
                                 out_of_range=cfg.out_of_range, source=str(cfg.tracking))
     maps_user = _load_maps(cfg, raw.n_coils)
-    kspace, whitened = (_prewhiten(raw) if cfg.prewhiten else (raw.kspace, False))
+    kspace, whiten = _prewhiten(raw) if cfg.prewhiten else (raw.kspace, None)
+    if whiten is not None and maps_user is not None:  # maps must see the same coil mixing
+        maps_user = np.einsum("ij,j...->i...", whiten, maps_user).astype(np.complex64)
 
     opt = ReconOptions(lam=cfg.lambda_, max_iterations=cfg.iterations, tolerance=cfg.tolerance,
                        backend=cfg.backend, coil_mode=cfg.coil_mode, max_states=cfg.max_states,
@@ -318,7 +323,7 @@ def reconstruct(config: ReconConfig, *, write: bool = False,
         "parameters": cfg.to_dict(),
         "motion_correction": motion is not None,
         "kspace_sign": raw.kspace_sign,
-        "prewhitened": whitened,
+        "prewhitened": whiten is not None,
         "matrix": list(matrix), "solve_grid": list(grid), "voxel_size_mm": list(dv),
         "dropped_samples": int(sum(r["dropped_samples"] for r in per_recon)),
         "solver": [{"volume": r["volume"], "slice": r["slice"], "iterations": r["iterations"],

@@ -1,0 +1,25 @@
+# A single motion-corrected reconstruction. Relative paths resolve against this file's folder.
+# Run:  mocorecon recon configs/recon.yaml        (any key: --set key=value)
+kspace: ../data/scan.h5            # ISMRMRD HDF5 (opened read-only)
+tracking: ../data/motion.csv       # motion log (csv: time,tx,ty,tz,qw,qx,qy,qz; xpace; matrices)
+tracking_format: auto              # auto | csv | xpace | matrices
+cross_calibration: ../data/xcal.txt  # patient_from_device 4x4 (file or inline list); omit: identity
+                                   # (xpace: derived from the header's patientPosition)
+clock_offset: 0.0                  # s; log time + clock_offset = scanner time
+tick: 0.0025                       # s per acquisition_time_stamp tick
+reference_time: first_readout      # or a scanner time in s
+out_of_range: error                # error | clamp: readouts outside the log
+motion_correction: true
+output: ../out/scan_moco.nii.gz    # .nii or .nii.gz; sidecar scan_moco.json next to it
+complex: false                     # complex64 output instead of magnitude float32
+motion_plot: ../out/scan_motion.png
+iterations: 30                     # CG iterations
+tolerance: 1.0e-6                  # CG relative residual
+lambda: 1.0e-3                     # Tikhonov weight relative to diag(E^H E)
+backend: auto                      # auto | finufft | cufinufft | torchkbnufft
+device: cpu                        # cpu | cuda | auto
+coil_mode: auto                    # auto | static | dominant | states
+max_states: 4
+kspace_sign: auto                  # auto (conjugate Siemens) | ismrmrd | conjugate
+prewhiten: true                    # use noise readouts when present
+calibration_size: 24               # central k-space lines for coil-map estimation
