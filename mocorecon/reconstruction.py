@@ -91,6 +91,10 @@ class ReconOptions:
             raise ConfigError(f"lambda must be finite and >= 0, got {self.lam}")
         if self.max_iterations < 0:
             raise ConfigError(f"iterations must be >= 0, got {self.max_iterations}")
+        if self.max_states < 1:
+            raise ConfigError(f"max_states must be >= 1, got {self.max_states}")
+        if self.calibration_size < 2:
+            raise ConfigError(f"calibration_size must be >= 2, got {self.calibration_size}")
 
 
 @dataclass
@@ -123,18 +127,23 @@ def resolve_device(device: str) -> torch.device:
     return dev
 
 
-def _calibration_window(omega: Tensor, im_size: tuple[int, ...], size: int) -> Tensor:
-    """Hann window over the central ``size`` lines (rad/voxel positions) -> weights (K,)."""
+def _calibration_window(omega: Tensor, lines: tuple[int, ...], size: int) -> Tensor:
+    """Hann window over the central ``size`` k-space lines -> weights (K,).
+
+    ``omega`` (ndim, K) is in rad/voxel; ``lines[d]`` is the number of lines spanning
+    ``[-pi, pi)`` along axis ``d`` of the *recon* matrix (with readout oversampling the solve
+    grid is longer along read, but the window must cover the same k-extent).
+    """
     w = torch.ones(omega.shape[1], dtype=omega.dtype, device=omega.device)
-    for d, n in enumerate(im_size):
-        half = math.pi * min(size, n) / n  # half-width in rad/voxel
+    for d, n in enumerate(lines):
+        half = math.pi * min(size, n) / n  # rad/voxel
         r = (omega[d].abs() / half).clamp(max=1.0)
         w = w * torch.cos(0.5 * math.pi * r) ** 2
     return w
 
 
 def estimate_coil_maps(y: Tensor, omega: Tensor, im_size: tuple[int, ...], *, backend: str,
-                       calibration_size: int = 24, dilate_voxels: int = 4,
+                       calibration_size: int = 24, dilate_voxels: int = 4, lines: tuple[int, ...] | None = None,
                        dtype: torch.dtype = torch.complex64) -> tuple[Tensor, Tensor]:
     """Walsh maps from the k-space centre, in the frame of the given positions.
 
@@ -144,13 +153,15 @@ def estimate_coil_maps(y: Tensor, omega: Tensor, im_size: tuple[int, ...], *, ba
         Samples.
     omega : Tensor (ndim, K)
         Their nominal positions in rad/voxel (scanner-fixed logical frame).
+    lines : tuple of int, optional
+        Lines per axis that ``calibration_size`` counts in (the recon matrix; default ``im_size``).
 
     Returns
     -------
     maps : Tensor (C, *N)
     mask : Tensor of bool (*N)
     """
-    w = _calibration_window(omega, im_size, calibration_size)
+    w = _calibration_window(omega, lines or im_size, calibration_size)
     keep = w > 1e-6
     nufft = NUFFT(im_size, omega[:, keep], backend=backend, dtype=dtype)
     low = nufft.adjoint(y[:, keep] * w[keep].to(dtype))
@@ -181,6 +192,8 @@ def reconstruct_samples(
     coil_maps: Tensor | None = None,
     coil_maps_frame: str = "scanner",
     sample_mask: Tensor | None = None,
+    calibration: tuple[Tensor, Tensor] | None = None,
+    recon_matrix: tuple[int, ...] | None = None,
     options: ReconOptions | None = None,
     callback: Callable[[int, Tensor, Tensor], None] | None = None,
 ) -> ReconResult:
@@ -204,6 +217,12 @@ def reconstruct_samples(
         to ``coil_mode``; ``reference`` maps are used as given.
     sample_mask : Tensor of bool (R, S), optional
         Samples to use (False: not acquired).
+    calibration : (Tensor (Rc, C, S), Tensor (Rc, S, ndim)), optional
+        Extra calibration-only readouts and their nominal positions (rad/mm): used, with the
+        imaging data, to estimate coil maps, but not in the data-consistency term.
+    recon_matrix : tuple of int, optional
+        The matrix the output is cropped to (``matrix`` spans the encoded FOV, which is larger
+        with oversampling); ``calibration_size`` counts its lines. Default ``matrix``.
     options : ReconOptions
     callback : callable, optional
         ``callback(iteration, x, relative_residual)`` from CG.
@@ -233,6 +252,10 @@ def reconstruct_samples(
         raise InputError(f"reconstruct: motion must have shape ({R}, {nd + 1}, {nd + 1}), "
                          f"got {tuple(B.shape)}")
 
+    if B is not None:
+        det = torch.linalg.det(B[:, :nd, :nd]).abs()
+        if ((det - 1).abs() > 1e-6).any():  # affine motion: s = |det F| e^{-i d.k} M0(F^T k)
+            y_all = y_all / det.to(y_all.real.dtype)[None, :, None]
     aug = augment_kspace(k_nom, B)
     inside = grid_box_mask(aug.k_rotated, dv.to(dev)) & valid
     dropped = int((valid & ~inside).sum())
@@ -250,16 +273,24 @@ def reconstruct_samples(
     readout_of_sample = torch.arange(R, device=dev)[:, None].expand(R, S)[inside]
     state_index = torch.zeros(K, dtype=torch.long, device=dev)
     mode = opt.coil_mode
-    max_motion_mm = 0.0
-    if B is not None:
-        feats = B[:, :nd, nd].norm(dim=1)
-        max_motion_mm = float(feats.max()) if R else 0.0
+    max_motion_mm = 0.0  # largest displacement of a point at state_radius_mm from the centre
+    if B is not None and R:
+        shift = B[:, :nd, nd].norm(dim=1)
+        eye = torch.eye(nd, dtype=B.dtype, device=B.device)
+        spin = torch.linalg.matrix_norm(B[:, :nd, :nd] - eye, ord=2)  # = 2 sin(angle / 2) if rigid
+        max_motion_mm = float((shift + opt.state_radius_mm * spin).max())
     if coil_maps is None:
         dil = opt.mask_dilation
         if dil is None:
-            dil = 4 + int(math.ceil(max_motion_mm / float(dv.min())))
-        maps_scanner, _ = estimate_coil_maps(y_all[:, valid], omega_nominal, im_size, backend=backend,
-                                             calibration_size=opt.calibration_size,
+            dil = min(4 + int(math.ceil(max_motion_mm / float(dv.min()))), max(im_size) // 4)
+        y_cal, om_cal = y_all[:, valid], omega_nominal
+        if calibration is not None and calibration[0].shape[0]:
+            ck, kk = calibration
+            y_cal = torch.cat([y_cal, ck.to(dev, opt.dtype).permute(1, 0, 2).reshape(C, -1)], dim=1)
+            om_c = to_rad_per_voxel(kk.to(dev, torch.float64).reshape(-1, nd), dv.to(dev)).T
+            om_cal = torch.cat([om_cal, om_c], dim=1)
+        maps_scanner, _ = estimate_coil_maps(y_cal, om_cal.contiguous(), im_size, backend=backend,
+                                             calibration_size=opt.calibration_size, lines=recon_matrix,
                                              dilate_voxels=dil, dtype=opt.dtype)
         frame = "scanner"
     else:
@@ -271,14 +302,14 @@ def reconstruct_samples(
     n_states = 1
     if B is None or frame == "reference" or mode == "static":
         maps = maps_scanner[None]
-        mode_used = "static" if B is not None and frame == "scanner" else "as-given"
+        mode_used = "static" if B is not None and frame == "scanner" else "no-motion" if B is None else "as-given"
     elif mode == "dominant":
         st = motion_states(B, n_states=1, radius_mm=opt.state_radius_mm)
         maps = resample_maps(maps_scanner, st.motion, dv)
         mode_used = "dominant"
-    else:
-        st = motion_states(B, max_states=opt.max_states if mode in ("auto", "states") else 1,
-                           tolerance_mm=opt.state_tolerance_mm, radius_mm=opt.state_radius_mm)
+    else:  # "states": exactly max_states; "auto": as few as keep readouts within tolerance
+        st = motion_states(B, max_states=opt.max_states, tolerance_mm=opt.state_tolerance_mm,
+                           radius_mm=opt.state_radius_mm, n_states=opt.max_states if mode == "states" else None)
         maps = resample_maps(maps_scanner, st.motion, dv)
         state_index = st.index.to(dev)[readout_of_sample]
         n_states = maps.shape[0]
@@ -336,15 +367,3 @@ def reconstruct_samples(
         "timings_s": timings,
     }
     return ReconResult(image=res.x, coil_maps=maps, stats=stats)
-
-
-def adjoint_image(kspace: Tensor, k_logical: Tensor, matrix: tuple[int, ...], voxel_size_mm: Any,
-                  backend: str = "auto") -> Tensor:
-    """Root-sum-of-squares of the per-coil adjoint NUFFT / N (a quick look, no motion)."""
-    im_size = tuple(matrix)
-    dv = torch.as_tensor(voxel_size_mm, dtype=torch.float64)
-    omega = to_rad_per_voxel(k_logical.reshape(-1, len(im_size)).double(), dv).T.contiguous()
-    y = kspace.permute(1, 0, 2).reshape(kspace.shape[1], -1)
-    img = NUFFT(im_size, omega, backend=backend).adjoint(y.to(torch.complex64))
-    return torch.sqrt((img.abs() ** 2).sum(0)) / math.prod(im_size)
-

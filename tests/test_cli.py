@@ -98,6 +98,12 @@ def test_batch_three_jobs_one_broken(dataset: Path, tmp_path: Path, capsys: pyte
     # --resume skips the finished jobs
     rc, stdout, _ = _run(["batch", str(jobs), "--resume"], capsys)
     assert rc == 1 and stdout.count("skipped") == 2
+    # parallel workers give the same outcome
+    for name in ("o1.nii.gz", "o3.nii.gz"):
+        (tmp_path / name).unlink()
+    rc, stdout, _ = _run(["batch", str(jobs), "--jobs", "2"], capsys)
+    assert rc == 1 and "2 of 3 jobs ok" in stdout
+    assert (tmp_path / "o1.nii.gz").exists() and (tmp_path / "o3.nii.gz").exists()
 
 
 def test_simulate_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -195,3 +195,49 @@ def test_2d_multislice_stack_inplane_correction_and_affine(tmp_path: Path) -> No
         centre = aff @ np.array([N // 2, N // 2, z, 1.0])
         np.testing.assert_allclose(centre[:3], st["positions"][z], atol=1e-6)
     assert cor.stats["motion"]["max_through_plane_translation_mm"] < 1e-4
+
+
+def test_repetitions_become_4th_axis(sim, tmp_path: Path) -> None:
+    raw = read_ismrmrd(str(sim.kspace_static))
+    n = raw.n_readouts
+    two = dataclasses.replace(
+        raw, kspace=np.concatenate([raw.kspace, 0.5 * raw.kspace]), e1=np.tile(raw.e1, 2), e2=np.tile(raw.e2, 2),
+        slice=np.tile(raw.slice, 2), time_s=np.concatenate([raw.time_s, raw.time_s + 100.0]),
+        center_sample=np.tile(raw.center_sample, 2), read_dir=np.tile(raw.read_dir, (2, 1)),
+        phase_dir=np.tile(raw.phase_dir, (2, 1)), slice_dir=np.tile(raw.slice_dir, (2, 1)),
+        position=np.tile(raw.position, (2, 1)), repetition=np.repeat([0, 1], n), average=None, contrast=None,
+        segment=None, phase=None, set=None, flags=None, acquisition_index=None)
+    write_ismrmrd(tmp_path / "reps.h5", two)
+    out = tmp_path / "reps.nii.gz"
+    res = reconstruct(config_from_dict({"kspace": str(tmp_path / "reps.h5"), "iterations": 8, "output": str(out)}),
+                      write=True)
+    assert res.image.shape == (*sim.recon_matrix, 2)
+    assert nib.load(out).shape == (*sim.recon_matrix, 2)
+    a, b = res.image[..., 0].abs(), res.image[..., 1].abs()
+    assert float((b - 0.5 * a).norm() / (0.5 * a).norm()) < 1e-3
+
+
+def test_calibration_lines_feed_coil_maps(sim, tmp_path: Path) -> None:
+    """R=2 undersampled imaging lines plus fully sampled calibration-only centre lines: the maps
+    come from the calibration lines, which the undersampled data alone cannot give."""
+    raw = read_ismrmrd(str(sim.kspace_static))
+    c1 = raw.center_e1
+    keep = raw.e1 % 2 == 0
+    cal = np.abs(raw.e1 - c1) < 4
+    under = dataclasses.replace(
+        raw, kspace=raw.kspace[keep], e1=raw.e1[keep], e2=raw.e2[keep], slice=raw.slice[keep],
+        time_s=raw.time_s[keep], center_sample=raw.center_sample[keep], read_dir=raw.read_dir[keep],
+        phase_dir=raw.phase_dir[keep], slice_dir=raw.slice_dir[keep], position=raw.position[keep],
+        average=None, repetition=None, contrast=None, segment=None, phase=None, set=None, flags=None,
+        acquisition_index=None)
+    with_cal = dataclasses.replace(under, calib_kspace=raw.kspace[cal], calib_e1=raw.e1[cal],
+                                   calib_e2=raw.e2[cal], calib_slice=raw.slice[cal])
+    write_ismrmrd(tmp_path / "under.h5", under)
+    write_ismrmrd(tmp_path / "under_cal.h5", with_cal)
+    ref = reconstruct(config_from_dict({"kspace": str(sim.kspace_static), "iterations": 15}))
+    kw = {"iterations": 15, "calibration_size": 8}
+    a = reconstruct(config_from_dict({"kspace": str(tmp_path / "under.h5"), **kw}))
+    b = reconstruct(config_from_dict({"kspace": str(tmp_path / "under_cal.h5"), **kw}))
+    assert read_ismrmrd(str(tmp_path / "under_cal.h5")).calib_kspace.shape[0] == int(cal.sum())
+    e_a, e_b = nrmse(a.image, ref.image), nrmse(b.image, ref.image)
+    assert e_b < 0.8 * e_a, (e_a, e_b)

@@ -155,87 +155,82 @@ def _batch_parser(sub: Any) -> argparse.ArgumentParser:
     return p
 
 
-def _up_to_date(cfg: Any) -> bool:
+def _up_to_date(cfg: Any, batch_file: Path) -> bool:
+    """Output and sidecar exist and are newer than every input and the batch file."""
+    from ..io.nifti import sidecar_path
+
     out = Path(cfg.output)
-    if not out.exists():
+    if not out.exists() or not sidecar_path(out).exists():
         return False
-    inputs = [cfg.kspace, cfg.tracking, cfg.coil_maps,
-              cfg.cross_calibration if isinstance(cfg.cross_calibration, Path) else None, Path(cfg.source)
-              if Path(cfg.source.split(":")[0]).exists() else None]
+    inputs = [cfg.kspace, cfg.tracking, cfg.coil_maps, batch_file,
+              cfg.cross_calibration if isinstance(cfg.cross_calibration, Path) else None]
     newest = max((Path(p).stat().st_mtime for p in inputs if p is not None and Path(p).exists()), default=0.0)
-    return out.stat().st_mtime > newest
+    return min(out.stat().st_mtime, sidecar_path(out).stat().st_mtime) > newest
 
 
-def _run_job(cfg: Any) -> tuple[str, str]:
-    """Run one job in a worker; returns (status, detail)."""
+def _run_job(cfg: Any, progress: Callable[..., None] | None = None, debug: bool = False) -> tuple[str, str]:
+    """Run one job; returns (status, detail). Never raises: a batch reports every failure."""
     from ..pipeline.run import reconstruct
 
     try:
-        res = reconstruct(cfg, write=True)
+        res = reconstruct(cfg, write=True, progress=progress)
         return "ok", str(res.outputs[0])
     except MocoreconError as exc:
         return "failed", str(exc)
     except Exception as exc:  # noqa: BLE001 - a batch reports every failure and goes on
+        if debug:
+            traceback.print_exc()
         return "failed", f"{type(exc).__name__}: {exc}"
 
 
 def _cmd_batch(args: argparse.Namespace, progress: Progress) -> int:
-    from ..pipeline.config import parse_override
-    from ..pipeline.run import reconstruct
+    from ..pipeline.config import load_batch, parse_override
 
     ov = dict(parse_override(s) for s in args.set)
-    jobs = __import__("mocorecon.pipeline.config", fromlist=["load_batch"]).load_batch(args.jobs_file, ov)
-    results: list[tuple[str, str, str]] = []
+    jobs = load_batch(args.jobs_file, ov)
+    results: dict[str, tuple[str, str]] = {}
     todo = []
     for job in jobs:
         if job.config is None:
-            results.append((job.name, "failed", job.error or "invalid job"))
-        elif args.resume and _up_to_date(job.config):
-            results.append((job.name, "skipped", f"{job.config.output} is up to date"))
+            results[job.name] = ("failed", job.error or "invalid job")
+        elif args.resume and _up_to_date(job.config, args.jobs_file):
+            results[job.name] = ("skipped", f"{job.config.output} is up to date")
         else:
             todo.append(job)
     n = len(jobs)
 
-    def bar(done: int) -> None:
+    def bar() -> None:
+        done = len(results)
         fill = int(20 * done / max(n, 1))
         progress.line(f"batch [{'#' * fill}{'.' * (20 - fill)}] {done}/{n} jobs", final=done == n)
 
-    done = len(results)
-    bar(done)
+    bar()
     if args.jobs > 1 and len(todo) > 1:
+        import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        # spawn, not fork: a forked child of a process with OpenMP/torch threads can hang
+        with ProcessPoolExecutor(max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = {job.name: pool.submit(_run_job, job.config) for job in todo}
             for name, fut in futures.items():
-                status, detail = fut.result()
-                results.append((name, status, detail))
-                done += 1
-                bar(done)
+                try:
+                    results[name] = fut.result()
+                except Exception as exc:  # noqa: BLE001 - a worker died (out of memory, crash)
+                    results[name] = ("failed", f"worker died: {type(exc).__name__}: {exc}")
+                bar()
     else:
         for job in todo:
             label = f"[{job.name}]"
-            try:
-                res = reconstruct(job.config, write=True,
-                                  progress=lambda s, it, tot, rel, label=label: progress.cg(f"{label} {s}", it, tot, rel))
-                results.append((job.name, "ok", str(res.outputs[0])))
-            except MocoreconError as exc:
-                results.append((job.name, "failed", str(exc)))
-            except Exception as exc:  # noqa: BLE001 - keep going, report it
-                if args.debug:
-                    traceback.print_exc()
-                results.append((job.name, "failed", f"{type(exc).__name__}: {exc}"))
-            done += 1
-            bar(done)
-    order = {job.name: i for i, job in enumerate(jobs)}
-    results.sort(key=lambda r: order.get(r[0], 0))
-    width = max(len(r[0]) for r in results)
+            results[job.name] = _run_job(
+                job.config, lambda s, it, tot, rel, label=label: progress.cg(f"{label} {s}", it, tot, rel), args.debug)
+            bar()
+    width = max(len(job.name) for job in jobs)
     print(f"{'job':<{width}}  status   detail")
-    for name, status, detail in results:
-        print(f"{name:<{width}}  {status:<7}  {detail}")
-    failed = [r for r in results if r[1] == "failed"]
-    print(f"{n - len(failed)} of {n} jobs ok" + (f", {len(failed)} failed: " + ", ".join(r[0] for r in failed)
-                                                  if failed else ""))
+    for job in jobs:
+        status, detail = results[job.name]
+        print(f"{job.name:<{width}}  {status:<7}  {detail}")
+    failed = [job.name for job in jobs if results[job.name][0] == "failed"]
+    print(f"{n - len(failed)} of {n} jobs ok" + (f", {len(failed)} failed: " + ", ".join(failed) if failed else ""))
     return 1 if failed else 0
 
 
@@ -248,7 +243,10 @@ def _simulate_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--scenario", choices=["default", "paper"], default="default")
     p.add_argument("--matrix", type=int, nargs=3, metavar=("NR", "NP", "NS"))
     p.add_argument("--coils", type=int, default=8)
-    p.add_argument("--motion", choices=["nod", "drift", "step", "random", "none"], default="nod")
+    p.add_argument("--motion", choices=["nod", "drift", "step", "random", "two_positions", "none"], default=None,
+                   help="motion profile (default: the scenario's)")
+    p.add_argument("--max-rotation", type=float, default=None, help="largest rotation (deg)")
+    p.add_argument("--max-translation", type=float, default=None, help="largest translation (mm)")
     p.add_argument("--tracking-format", choices=["csv", "xpace"], default="csv")
     p.add_argument("--seed", type=int, default=0)
     _add_common(p)
@@ -259,6 +257,7 @@ def _cmd_simulate(args: argparse.Namespace, progress: Progress) -> int:
     from ..pipeline.simulate import simulate
 
     kw: dict[str, Any] = dict(scenario=args.scenario, n_coils=args.coils, motion=args.motion,
+                              max_rotation_deg=args.max_rotation, max_translation_mm=args.max_translation,
                               tracking_format=args.tracking_format, seed=args.seed,
                               progress=(None if args.quiet else (lambda s: progress.line(s, final=True))))
     if args.matrix:

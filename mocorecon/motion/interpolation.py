@@ -76,8 +76,8 @@ def interpolate_poses(
         raise InputError(f"interpolate_poses: out_of_range must be 'error' or 'clamp', "
                          f"got {out_of_range!r}")
     P = poses if isinstance(poses, Transform) else Transform.from_matrix(poses)
-    t = torch.as_tensor(times, dtype=torch.float64, device=P.device)
-    tq = torch.as_tensor(query_times, dtype=torch.float64, device=P.device)
+    t = torch.as_tensor(times, dtype=torch.float64, device=P.device).contiguous()
+    tq = torch.as_tensor(query_times, dtype=torch.float64, device=P.device).contiguous()
     scalar_query = tq.ndim == 0
     tq = tq.reshape(-1)
     if t.ndim != 1 or P.matrix.ndim != 3 or P.matrix.shape[0] != t.shape[0]:

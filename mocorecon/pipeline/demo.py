@@ -24,6 +24,9 @@ from .simulate import simulate
 
 __all__ = ["run_demo", "SIMULATION"]
 
+TITLES = {"default": "mocorecon demo: analytic phantom, nodding motion during the scan (per-readout correction)",
+          "paper": "mocorecon demo: the seed paper's experiment (60 deg + 10 mm between two positions)"}
+
 #: What the demo simulates: the default scenario with clearly visible nodding motion.
 SIMULATION: dict[str, Any] = {"motion": "nod", "max_rotation_deg": 8.0, "max_translation_mm": 6.0}
 
@@ -68,11 +71,11 @@ def run_demo(outdir: str | Path = "mocorecon_demo", *, iterations: int = 15, dev
         stats[name] = res.stats
     text = {k: f"NRMSE {v['nrmse']:.3f}  SSIM {v['ssim']:.3f}" for k, v in metrics.items()}
     png = write_comparison_png(out / "demo_comparison.png", volumes, metrics=text,
-                               title="mocorecon demo: analytic phantom, per-readout motion")
+                               title=TITLES.get(scenario, "mocorecon demo"))
     if not quiet:
         m = stats["corrected"].get("motion", {})
         print(f"\nmotion: up to {m.get('max_rotation_deg', 0):.2f} deg and {m.get('max_translation_mm', 0):.2f} mm "
-              f"(patient frame, relative to the first readout)")
+              f"(patient frame, relative to the reference pose at {m.get('reference_time_s', 0):.2f} s)")
         print(f"{'reconstruction':<14} {'NRMSE':>7} {'SSIM':>7} {'time':>7}")
         for k, v in metrics.items():
             print(f"{k:<14} {v['nrmse']:>7.3f} {v['ssim']:>7.3f} {v['seconds']:>6.1f}s")

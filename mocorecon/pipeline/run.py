@@ -41,14 +41,15 @@ from ..io.tracking import read_cross_calibration, read_tracking
 from ..kspace.cartesian import cartesian_kspace
 from ..motion.readout_motion import inplane_motion, motion_parameters, motion_summary, readout_motion
 from ..reconstruction import ReconOptions, reconstruct_samples
-from .config import ReconConfig
+from .config import ReconConfig, config_from_dict, load_config
 
 __all__ = ["reconstruct", "Reconstruction", "cross_calibration_for", "PATIENT_POSITION_DEVICE"]
 
 log = logging.getLogger("mocorecon")
 
-#: ``device_from_patient`` of the magnet's own frame for each patient position (twixtools);
-#: each is its own inverse, so it is also ``patient_from_device``.
+#: ``device_from_patient`` of the magnet's own frame for each patient position (HFS, HFP, FFS
+#: from twixtools; FFP is their product, not checked against data); each is its own inverse,
+#: so it is also ``patient_from_device``.
 PATIENT_POSITION_DEVICE = {
     "HFS": np.diag([1.0, -1.0, -1.0, 1.0]),
     "HFP": np.diag([-1.0, 1.0, -1.0, 1.0]),
@@ -64,7 +65,9 @@ class Reconstruction:
     Attributes
     ----------
     image : Tensor (N0, N1, N2[, V]), complex64
-        The object in its reference pose; axes (read, phase, slice[, volume]).
+        The object in its reference pose; axes (read, phase, slice[, volume]). For a 2D stack
+        that had to be split (non-uniform spacing or mixed orientations) this is the first
+        group; ``stats["slice_groups"]`` lists them and ``write=True`` writes one file each.
     affine : ndarray (4, 4)
         Voxel -> RAS mm, as written to the NIfTI (sform and qform).
     affine_lps : ndarray (4, 4)
@@ -140,18 +143,76 @@ def _prewhiten(raw: RawData) -> tuple[np.ndarray, np.ndarray | None]:
     return y.numpy(), Linv.numpy()
 
 
-def _load_maps(cfg: ReconConfig, n_coils: int) -> np.ndarray | None:
+def _load_maps(cfg: ReconConfig, raw: RawData, nd: int, matrix: tuple[int, ...],
+               whiten: np.ndarray | None) -> np.ndarray | None:
+    """User coil maps, ``(C, *matrix)`` in 3D or ``(C, N0, N1, n_slices)`` in 2D (slices in
+    ``idx.slice`` order), whitened like the data."""
     if cfg.coil_maps is None:
         return None
     p = str(cfg.coil_maps)
-    if p.endswith(".npy"):
-        maps = np.load(p)
-    else:
-        data, _ = read_nifti(p)
-        maps = np.moveaxis(data, -1, 0)
-    if maps.shape[0] != n_coils:
-        raise InputError(f"{p}: coil maps have {maps.shape[0]} coils, the data {n_coils}")
-    return maps.astype(np.complex64)
+    try:
+        if p.endswith(".npy"):
+            maps = np.load(p)
+        else:
+            data, _ = read_nifti(p)
+            maps = np.moveaxis(data, -1, 0)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{p}: coil_maps: cannot read ({exc})") from None
+    n_slices = len(set(raw.slice.tolist()))
+    want = (raw.n_coils, *matrix) if nd == 3 else (raw.n_coils, *matrix, n_slices)
+    if tuple(maps.shape) != want:
+        raise InputError(f"{p}: coil_maps: shape {tuple(maps.shape)}, expected {want} (coils, read, phase, "
+                         f"{'slice' if nd == 3 else 'slices'})")
+    if not np.isfinite(maps).all():
+        raise InputError(f"{p}: coil_maps: contains non-finite values")
+    maps = maps.astype(np.complex64)
+    if whiten is not None:  # the maps must see the same coil mixing as the data
+        maps = np.einsum("ij,j...->i...", whiten, maps).astype(np.complex64)
+    if nd == 2:  # index by idx.slice
+        order = sorted(set(raw.slice.tolist()))
+        full = np.zeros((*maps.shape[:-1], max(order) + 1), np.complex64)
+        full[..., order] = maps
+        maps = full
+    return maps
+
+
+def _slice_geometry(raw: RawData, rows: np.ndarray | None, src: str
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(read, phase, slice, position) of a slab or slice, checked to be the same on every readout
+    and re-orthonormalised (converters round the direction cosines)."""
+    sel = np.arange(raw.n_readouts) if rows is None else np.nonzero(rows)[0]
+    dirs = [raw.read_dir[sel], raw.phase_dir[sel], raw.slice_dir[sel], raw.position[sel]]
+    for name, d, tol in zip(("read_dir", "phase_dir", "slice_dir", "position"), dirs, (1e-3, 1e-3, 1e-3, 1e-2)):
+        dev = np.abs(d - d[0]).max()
+        if dev > tol:
+            bad = int(sel[np.nonzero(np.abs(d - d[0]).max(axis=1) > tol)[0][0]])
+            acq = int(raw.acquisition_index[bad]) if raw.acquisition_index is not None else bad
+            raise InputError(f"{src}: acquisition {acq}: {name} differs from the "
+                             f"first readout of its slice by {dev:.3g} (prospectively updated geometry is not "
+                             "supported)")
+    r, p_, s_, pos = (d[0].astype(np.float64) for d in dirs)
+    r = r / np.linalg.norm(r)
+    p_ = p_ - (p_ @ r) * r
+    p_ = p_ / np.linalg.norm(p_)
+    hand = np.sign(np.dot(np.cross(r, p_), s_)) or 1.0
+    return r, p_, hand * np.cross(r, p_), pos
+
+
+def _calibration(raw: RawData, whiten: np.ndarray | None, slice_index: int | None, nd: int
+                 ) -> tuple[Tensor, Tensor] | None:
+    """Calibration-only readouts (for coil maps) of one slice (2D) or all (3D), with positions."""
+    if raw.calib_kspace is None or raw.calib_kspace.shape[0] == 0 or raw.calib_kspace.shape[2] != raw.n_samples:
+        return None
+    sel = np.ones(raw.calib_kspace.shape[0], bool) if slice_index is None else raw.calib_slice == slice_index
+    if not sel.any():
+        return None
+    data = raw.calib_kspace[sel]
+    if whiten is not None:
+        data = np.einsum("ij,rjs->ris", whiten, data)
+    k = cartesian_kspace(raw.n_samples, int(raw.center_sample[0]), raw.calib_e1[sel],
+                         raw.calib_e2[sel] if nd == 3 else None, raw.center_e1, raw.center_e2,
+                         raw.encoded_fov_mm)[..., :nd]
+    return torch.from_numpy(np.ascontiguousarray(data)), k
 
 
 def _grid(raw: RawData, nd: int) -> tuple[tuple[int, ...], tuple[float, ...], tuple[int, ...]]:
@@ -182,14 +243,15 @@ def _pad_maps(maps: np.ndarray, grid: tuple[int, ...]) -> Tensor:
     return torch.complex(re, im)
 
 
-def reconstruct(config: ReconConfig, *, write: bool = False,
+def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *, write: bool = False,
                 progress: Callable[[str, int, int, float], None] | None = None) -> Reconstruction:
     """Reconstruct a dataset described by a validated config.
 
     Parameters
     ----------
-    config : ReconConfig
-        From :func:`mocorecon.load_config` or :func:`mocorecon.pipeline.config.config_from_dict`.
+    config : ReconConfig, path or dict
+        From :func:`mocorecon.load_config` (a path is loaded with it), or a mapping of config
+        keys (validated with :func:`mocorecon.pipeline.config.config_from_dict`).
     write : bool
         Write the NIfTI, its sidecar and (if configured) the motion plot. Without it there are
         no side effects.
@@ -200,6 +262,10 @@ def reconstruct(config: ReconConfig, *, write: bool = False,
     -------
     Reconstruction
     """
+    if isinstance(config, str | os.PathLike):
+        config = load_config(config)
+    elif isinstance(config, dict):
+        config = config_from_dict(config)
     cfg = config
     t_start = time.perf_counter()
     _check_inputs(cfg, write)
@@ -208,10 +274,11 @@ def reconstruct(config: ReconConfig, *, write: bool = False,
     # ---- cheap inputs first: the log and the cross-calibration ----------------------------
     log_data = None
     use_motion = cfg.motion_correction and cfg.tracking is not None
+    X = None
     if use_motion:
         log_data = read_tracking(str(cfg.tracking), cfg.tracking_format)
-    if isinstance(cfg.cross_calibration, list | Path) and cfg.tracking is not None:
-        cross_calibration_for(cfg, None, "csv")  # validate early (rigid, 4x4)
+        if cfg.cross_calibration is not None:
+            X = cross_calibration_for(cfg, None, log_data.format)  # validated before the k-space
 
     # ---- k-space ----------------------------------------------------------------------------
     raw = read_ismrmrd(str(cfg.kspace), tick_s=cfg.tick, kspace_sign=cfg.kspace_sign)
@@ -220,46 +287,50 @@ def reconstruct(config: ReconConfig, *, write: bool = False,
         raise InputError(f"{cfg.kspace}: trajectory {raw.trajectory!r} is not supported yet (Cartesian only)")
     nd = 3 if raw.is_3d else 2
     grid, dv, matrix = _grid(raw, nd)
-    X = None
     motion = None
     if use_motion:
         assert log_data is not None
         if not raw.has_timestamps:
             raise InputError(f"{cfg.kspace}: acquisitions have no time stamps; motion correction needs them "
                              "(set motion_correction: false to reconstruct without)")
-        X = cross_calibration_for(cfg, raw, log_data.format)
+        if X is None:
+            X = cross_calibration_for(cfg, raw, log_data.format)
         motion = readout_motion(raw.time_s, log_data.times_s, log_data.poses, X,
                                 clock_offset_s=cfg.clock_offset, reference_time_s=cfg.reference_time,
                                 out_of_range=cfg.out_of_range, source=str(cfg.tracking))
-    maps_user = _load_maps(cfg, raw.n_coils)
     kspace, whiten = _prewhiten(raw) if cfg.prewhiten else (raw.kspace, None)
-    if whiten is not None and maps_user is not None:  # maps must see the same coil mixing
-        maps_user = np.einsum("ij,j...->i...", whiten, maps_user).astype(np.complex64)
+    maps_user = _load_maps(cfg, raw, nd, matrix, whiten)
 
     opt = ReconOptions(lam=cfg.lambda_, max_iterations=cfg.iterations, tolerance=cfg.tolerance,
                        backend=cfg.backend, coil_mode=cfg.coil_mode, max_states=cfg.max_states,
                        calibration_size=cfg.calibration_size, device=cfg.device)
     opt.validate()
 
-    # ---- groups: volumes (repetition, contrast) and, in 2D, slices ------------------------
-    vol_keys = sorted(set(zip(raw.repetition.tolist(), raw.contrast.tolist())))
+    # ---- groups: volumes (repetition, contrast, phase, set) and, in 2D, slices -------------
+    counters = np.stack([raw.repetition, raw.contrast, raw.phase, raw.set], axis=1)
+    vol_keys = sorted({tuple(int(v) for v in row) for row in counters})
     slices = sorted(set(raw.slice.tolist())) if nd == 2 else [None]
     k_all = cartesian_kspace(raw.n_samples, raw.center_sample, raw.e1, raw.e2 if nd == 3 else None,
                              raw.center_e1, raw.center_e2, raw.encoded_fov_mm)[..., :nd]
-    first = {s: int(np.nonzero(raw.slice == s)[0][0]) if s is not None else 0 for s in slices}
-    S0 = {s: slice_matrix(raw.read_dir[i], raw.phase_dir[i], raw.slice_dir[i], raw.position[i])
-          for s, i in first.items()}
+    # Samples stored as exact zeros on every coil were not acquired (zero-filled by a converter).
+    acquired = torch.from_numpy(np.abs(kspace).max(axis=1) > 0)
+    geometry = {s: _slice_geometry(raw, None if s is None else raw.slice == s, str(cfg.kspace)) for s in slices}
+    S0 = {s: slice_matrix(*geometry[s]) for s in slices}
     images: dict[tuple[Any, ...], Tensor] = {}
     per_recon: list[dict[str, Any]] = []
     through: dict[str, float] = {"max_through_plane_rotation_deg": 0.0, "max_through_plane_translation_mm": 0.0}
     total = len(vol_keys) * len(slices)
     done = 0
-    for vk in vol_keys:
-        for s in slices:
-            sel = (raw.repetition == vk[0]) & (raw.contrast == vk[1])
+    for s in slices:
+        calibration = _calibration(raw, whiten, s, nd)
+        maps_s = None if maps_user is None else _pad_maps(maps_user[..., s] if nd == 2 else maps_user, grid)
+        for vk in vol_keys:
+            sel = (counters == np.array(vk)).all(axis=1)
             if s is not None:
                 sel &= raw.slice == s
             rows = np.nonzero(sel)[0]
+            if rows.size == 0:
+                continue
             B = None
             if motion is not None:
                 A = motion.patient[rows]
@@ -272,38 +343,41 @@ def reconstruct(config: ReconConfig, *, write: bool = False,
                 else:
                     B = B4
             done += 1
-            label = f"volume {vk}" + (f" slice {s}" if s is not None else "")
+            label = "volume " + ",".join(map(str, vk)) + (f" slice {s}" if s is not None else "")
 
             def cb(it: int, x: Tensor, rel: Tensor, label: str = label) -> None:
                 if progress is not None:
                     progress(label, it, cfg.iterations, float(rel.max()))
 
-            res = reconstruct_samples(
-                torch.from_numpy(np.ascontiguousarray(kspace[rows])), k_all[rows],
-                matrix=grid, voxel_size_mm=dv, motion=B,
-                coil_maps=_pad_maps(maps_user, grid) if maps_user is not None else None,
-                coil_maps_frame=cfg.coil_maps_frame, options=opt, callback=cb)
+            try:
+                res = reconstruct_samples(
+                    torch.from_numpy(np.ascontiguousarray(kspace[rows])), k_all[rows],
+                    matrix=grid, voxel_size_mm=dv, motion=B, sample_mask=acquired[rows], calibration=calibration,
+                    recon_matrix=matrix, coil_maps=maps_s, coil_maps_frame=cfg.coil_maps_frame, options=opt,
+                    callback=cb)
+            except InputError as exc:
+                raise InputError(f"{cfg.kspace}: {label}: {exc}") from None
+            if progress is not None and res.stats["iterations"] < cfg.iterations:  # converged early
+                progress(label, res.stats["iterations"], res.stats["iterations"], res.stats["residuals"][-1])
+            missing = int((~acquired[rows]).sum())
             images[(vk, s)] = _crop(res.image.cpu(), grid, matrix)
-            per_recon.append({"volume": list(vk), "slice": s, **{k: v for k, v in res.stats.items()}})
+            per_recon.append({"volume": list(vk), "slice": s, "unacquired_samples": missing, **res.stats})
             log.info("%s: %d/%d done (%d CG iterations, backend %s)", label, done, total,
                      res.stats["iterations"], res.stats["backend"])
+    vol_keys = [vk for vk in vol_keys if all((vk, s) in images for s in slices)]
 
     # ---- assemble (read, phase, slice[, volume]) and the affine ----------------------------
     if nd == 3:
         vols = [images[(vk, None)] for vk in vol_keys]
-        i0 = first[None]
-        aff = affine_lps(raw.read_dir[i0], raw.phase_dir[i0], raw.slice_dir[i0], raw.position[i0],
-                         np.array(dv), np.array(matrix))
+        aff = affine_lps(*geometry[None], np.array(dv), np.array(matrix))
         groups_out = [(torch.stack(vols, -1) if len(vols) > 1 else vols[0], aff)]
     else:
-        pos = np.stack([raw.position[first[s]] for s in slices])
-        sdirs = np.stack([raw.slice_dir[first[s]] for s in slices])
-        i0 = first[slices[0]]
+        rdirs, pdirs, sdirs, pos = (np.stack([geometry[s][i] for s in slices]) for i in range(4))
         thickness = float(raw.encoded_fov_mm[2])
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            groups = stack_affine(raw.read_dir[i0], raw.phase_dir[i0], sdirs, pos, np.array(dv),
-                                  np.array(matrix), slice_thickness_mm=thickness)
+            groups = stack_affine(rdirs, pdirs, sdirs, pos, np.array(dv), np.array(matrix),
+                                  slice_thickness_mm=thickness)
         for w in caught:
             notes.append(str(w.message))
             warnings.warn(str(w.message), UserWarning, stacklevel=2)
@@ -312,6 +386,7 @@ def reconstruct(config: ReconConfig, *, write: bool = False,
             vols = [torch.stack([images[(vk, slices[j])] for j in g.indices], dim=2) for vk in vol_keys]
             groups_out.append((torch.stack(vols, -1) if len(vols) > 1 else vols[0], g.affine_lps))
     image, aff_lps = groups_out[0]
+    slice_groups = None if nd == 3 else [[int(slices[j]) for j in g.indices] for g in groups]
 
     wall = time.perf_counter() - t_start
     stats: dict[str, Any] = {
@@ -326,6 +401,8 @@ def reconstruct(config: ReconConfig, *, write: bool = False,
         "prewhitened": whiten is not None,
         "matrix": list(matrix), "solve_grid": list(grid), "voxel_size_mm": list(dv),
         "dropped_samples": int(sum(r["dropped_samples"] for r in per_recon)),
+        "unacquired_samples": int(sum(r["unacquired_samples"] for r in per_recon)),
+        "slice_groups": slice_groups,
         "solver": [{"volume": r["volume"], "slice": r["slice"], "iterations": r["iterations"],
                     "residual_history": r["residuals"]} for r in per_recon],
         "backend": per_recon[0]["backend"], "coil_mode": per_recon[0]["coil_mode"],
