@@ -156,7 +156,7 @@ def resample_maps(maps: Tensor, motion: Tensor, voxel_size_mm: Any) -> Tensor:
     Returns
     -------
     Tensor, shape (S, C, *N) (or (C, *N) for a single matrix)
-        Trilinear (bilinear in 2D) resampling; outside the grid the border value is kept.
+        Trilinear (bilinear in 2D) resampling; positions that leave the grid get zero maps.
     """
     single = motion.ndim == 2
     B = motion[None] if single else motion
@@ -244,6 +244,11 @@ def motion_states(motion: Tensor, *, max_states: int = 4, tolerance_mm: float = 
         Lever arm converting rotation to displacement (about the object's radius).
     n_states : int, optional
         Force exactly this many states (``min(n_states, R)``).
+
+    Returns
+    -------
+    MotionStates
+        State index per readout, representative motion per state (S, nd+1, nd+1), spread (mm).
     """
     nd = motion.shape[-1] - 1
     f = _features(motion.to(torch.float64), radius_mm)
@@ -256,7 +261,7 @@ def motion_states(motion: Tensor, *, max_states: int = 4, tolerance_mm: float = 
         for _ in range(1, k):
             d = torch.cdist(f, centers).min(dim=1).values
             centers = torch.cat([centers, f[d.argmax()][None]], dim=0)
-        for _ in range(iterations):
+        for _ in range(iterations if k > 1 else 0):
             idx = torch.cdist(f, centers).argmin(dim=1)
             centers = torch.stack([f[idx == j].median(dim=0).values if (idx == j).any() else centers[j]
                                    for j in range(k)])
@@ -265,7 +270,8 @@ def motion_states(motion: Tensor, *, max_states: int = 4, tolerance_mm: float = 
         best = (idx, centers, spread)
         if spread <= tolerance_mm:
             break
-    assert best is not None
+    if best is None:
+        raise ValueError(f"motion_states: need max_states >= 1 and at least one readout, got {max_states}, {R}")
     idx, centers, spread = best
     used, idx = torch.unique(idx, return_inverse=True)
     return MotionStates(index=idx, motion=_from_features(centers[used], radius_mm, nd).to(motion.dtype),

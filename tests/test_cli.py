@@ -62,8 +62,9 @@ def test_recon_config_corrects_motion(dataset: Path, tmp_path: Path, capsys: pyt
 
 def test_recon_flags_only_and_complex(dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "flags.nii"
-    rc, stdout, stderr = _run(["recon", "--kspace", str(dataset / "kspace.h5"), "--tracking", str(dataset / "motion.csv"),
-                               "--tracking-format", "csv", "--cross-calibration", str(dataset / "xcal.txt"),
+    rc, stdout, stderr = _run(["recon", "--kspace", str(dataset / "kspace.h5"),
+                               "--tracking", str(dataset / "motion.csv"), "--tracking-format", "csv",
+                               "--cross-calibration", str(dataset / "xcal.txt"),
                                "--clock-offset", "12.5", "--out", str(out), "--iterations", "3", "--lambda", "0.01",
                                "--device", "cpu", "--complex", "--set", "coil_mode=dominant"], capsys)
     assert rc == 0, stderr

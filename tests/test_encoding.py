@@ -347,3 +347,31 @@ def test_cartesian_sense_forward_is_centred_fft(im_size) -> None:
     assert rel_err(ifftc(y, nd), np.prod(im_size) * ref_inv) < 1e-12
     assert rel_err(fftc(x, nd), np.fft.fftshift(np.fft.fftn(np.fft.ifftshift(x.numpy(), axes=axes),
                                                             axes=axes), axes=axes)) < 1e-12
+
+
+# ------------------------------------------------------------ operator algebra and coils op
+def test_adjoint_composition_and_sensitivity_op() -> None:
+    """``.H`` swaps forward and adjoint; ``A @ B`` applies B first; SensitivityOp is exact."""
+    from mocorecon.operators import NUFFT, ComposedOperator, SensitivityOp
+
+    torch.manual_seed(3)
+    N = (6, 5)
+    maps = torch.randn(3, *N, dtype=torch.complex128)
+    S = SensitivityOp(maps)
+    omega = (torch.rand(2, 17, dtype=torch.float64) * 2 - 1) * np.pi
+    F = NUFFT(N, omega, backend="finufft", dtype=torch.complex128)
+    E = F @ S
+    assert isinstance(E, ComposedOperator) and E.ishape == N and E.oshape == (3, 17)
+    x = torch.randn(*N, dtype=torch.complex128)
+    y = torch.randn(3, 17, dtype=torch.complex128)
+    torch.testing.assert_close(E(x), F(maps * x))
+    torch.testing.assert_close(S(x), maps * x)
+    torch.testing.assert_close(S.adjoint(S(x)), S.normal(x))
+    torch.testing.assert_close(E.H(y), E.adjoint(y))
+    assert E.H.H is E
+    lhs = (E(x).conj() * y).sum()
+    rhs = (x.conj() * E.H(y)).sum()
+    torch.testing.assert_close(lhs, rhs)
+    with pytest.raises(ValueError, match="cannot compose"):
+        S @ F
+    assert "ishape" in repr(E)

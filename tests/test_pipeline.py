@@ -11,7 +11,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from mocorecon import load_config, phantom as ph, reconstruct
+from mocorecon import load_config, reconstruct
+from mocorecon import phantom as ph
 from mocorecon.errors import InputError
 from mocorecon.io.ismrmrd import read_ismrmrd, write_ismrmrd
 from mocorecon.io.rawdata import RawData
@@ -104,7 +105,6 @@ def test_zero_time_stamps_refuse_motion_correction(sim, tmp_path: Path) -> None:
 def _stack_2d(tmp_path: Path, *, n_slices: int = 3, N: int = 32, fov: float = 192.0, gap: float = 6.0,
               max_deg: float = 8.0, max_mm: float = 6.0, order: list[int] | None = None) -> dict:
     """An oblique 2D multi-slice ISMRMRD file with in-plane motion and its csv log (X = I)."""
-    rng = np.random.default_rng(0)
     M = Rotation.from_euler("xyz", [12, -8, 20], degrees=True).as_matrix()
     read, phase, slc = M[:, 0], M[:, 1], M[:, 2]
     p0 = np.array([5.0, -12.0, 30.0])

@@ -40,7 +40,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import tempfile
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -50,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from .atomic import write_text_atomic
 
 __all__ = [
     "CSV_HEADER",
@@ -573,28 +573,6 @@ def read_cross_calibration(source: Any, *, origin: str = "<inline>") -> np.ndarr
 # --------------------------------------------------------------------------------- writers
 
 
-def _atomic_write_text(path: PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
 def _check_series(path: PathLike, times_s: Any, q_wxyz: Any, t_mm: Any
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     name = _name(path)
@@ -638,7 +616,7 @@ def write_tracking_csv(path: PathLike, times_s: Any, q_wxyz: Any, t_mm: Any) -> 
     out = [",".join(CSV_HEADER)]
     for i in range(times.size):
         out.append(",".join(_r(v) for v in (times[i], *t[i], *q[i])))
-    _atomic_write_text(path, "\n".join(out) + "\n")
+    write_text_atomic(path, "\n".join(out) + "\n")
 
 
 def write_tracking_xpace(
@@ -710,7 +688,7 @@ def write_tracking_xpace(
         out.append(f"{i + 1} {int(us[i])} {pose(t[i], q[i])} + 0 0 *")
         if missing_every > 0 and (i + 1) % missing_every == 0:
             out.append(missing)
-    _atomic_write_text(path, "\n".join(out) + "\n")
+    write_text_atomic(path, "\n".join(out) + "\n")
 
 
 def write_cross_calibration(path: PathLike, matrix: Any) -> None:
@@ -735,4 +713,4 @@ def write_cross_calibration(path: PathLike, matrix: Any) -> None:
         header="mocorecon cross-calibration X = patient_from_device (4x4, rigid, mm; "
         "device coordinates -> patient LPS coordinates)",
     )
-    _atomic_write_text(path, buf.getvalue())
+    write_text_atomic(path, buf.getvalue())

@@ -14,6 +14,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from ..errors import InputError
 from ..geometry.transforms import Transform
 
 __all__ = ["augment_kspace", "grid_box_mask", "to_rad_per_voxel", "AugmentedKspace"]
@@ -65,7 +66,7 @@ def augment_kspace(k: Tensor, motion: Transform | Tensor | None, phi0: Tensor | 
     B: Any = motion.matrix if isinstance(motion, Transform) else torch.as_tensor(motion)
     B = B.to(dtype=k.dtype, device=k.device)
     if B.shape[-2:] != (nd + 1, nd + 1):
-        raise ValueError(f"motion must have shape (..., {nd + 1}, {nd + 1}) for {nd}D k-space, "
+        raise InputError(f"augment_kspace: motion must have shape (..., {nd + 1}, {nd + 1}) for {nd}D k-space, "
                          f"got {tuple(B.shape)}")
     while B.ndim < 3:
         B = B[None]

@@ -67,6 +67,12 @@ def readout_motion(readout_times_s: Any, log_times_s: Any, log_poses: Any, cross
         Readouts outside the log's span are an error naming both spans, or use the end poses.
     source : str
         Name of the log for error messages.
+
+    Returns
+    -------
+    ReadoutMotion
+        Device- and patient-frame motion per readout (R, 4, 4), the reference time and the
+        log's span in scanner time.
     """
     t_read = np.asarray(readout_times_s, dtype=np.float64)
     t_log = np.asarray(log_times_s, dtype=np.float64) + float(clock_offset_s)
@@ -86,7 +92,10 @@ def readout_motion(readout_times_s: Any, log_times_s: Any, log_poses: Any, cross
                              f"[{lo:.3f}, {hi:.3f}] s (scanner time)")
     P = Transform.from_matrix(torch.as_tensor(np.asarray(log_poses, dtype=np.float64)))
     query = np.concatenate([[t_ref], t_read])
-    P_q = interpolate_poses(t_log, P, query, out_of_range="clamp" if out_of_range == "clamp" else "error")
+    try:
+        P_q = interpolate_poses(t_log, P, query, out_of_range=out_of_range)  # type: ignore[arg-type]
+    except InputError as exc:
+        raise InputError(f"{source}: {exc}") from None
     P_ref, P_r = P_q[0], P_q[1:]
     A_dev = P_r @ P_ref.inverse()
     X = Transform.from_matrix(torch.as_tensor(np.asarray(cross_calibration, dtype=np.float64)))

@@ -78,9 +78,12 @@ class ComposedOperator(LinearOperator):
     """``outer @ inner``: apply ``inner`` first, then ``outer``."""
 
     def __init__(self, outer: LinearOperator, inner: LinearOperator) -> None:
-        if tuple(outer.ishape) != tuple(inner.oshape):
-            raise ValueError(f"cannot compose: {outer.ishape} != {inner.oshape}")
-        super().__init__(inner.ishape, outer.oshape)
+        # ``outer`` broadcasts over leading dimensions, so its input shape need only be a
+        # trailing part of ``inner``'s output shape (a NUFFT after coil maps, say).
+        n = len(outer.ishape)
+        if tuple(inner.oshape[len(inner.oshape) - n :]) != tuple(outer.ishape) or n > len(inner.oshape):
+            raise ValueError(f"cannot compose: {outer.ishape} is not a trailing part of {inner.oshape}")
+        super().__init__(inner.ishape, tuple(inner.oshape[: len(inner.oshape) - n]) + tuple(outer.oshape))
         self.outer = outer
         self.inner = inner
 

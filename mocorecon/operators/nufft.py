@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import ConfigError
+from ..errors import ConfigError, InputError
 from .base import LinearOperator
 
 __all__ = ["NUFFT", "available_backends", "resolve_backend", "BACKENDS"]
@@ -95,41 +95,43 @@ class _FinufftPlans:
             self._plans[key] = p
         return self._plans[key]
 
-    def type2(self, x: np.ndarray) -> np.ndarray:
-        """(B, *im_size) -> (B, K)"""
-        out = self.plan(2, x.shape[0]).execute(np.ascontiguousarray(x, dtype=self.np_complex))
-        return out.reshape(x.shape[0], -1)
+    def type2(self, x: Tensor) -> Tensor:
+        """(B, *im_size) -> (B, K), on the CPU through numpy."""
+        xn = np.ascontiguousarray(x.detach().cpu().numpy(), dtype=self.np_complex)
+        out = self.plan(2, x.shape[0]).execute(xn)
+        return torch.from_numpy(out.reshape(x.shape[0], -1)).to(x.device)
 
-    def type1(self, y: np.ndarray) -> np.ndarray:
-        """(B, K) -> (B, *im_size)"""
-        out = self.plan(1, y.shape[0]).execute(np.ascontiguousarray(y, dtype=self.np_complex))
-        return out.reshape(y.shape[0], *self.im_size)
+    def type1(self, y: Tensor) -> Tensor:
+        """(B, K) -> (B, *im_size), on the CPU through numpy."""
+        yn = np.ascontiguousarray(y.detach().cpu().numpy(), dtype=self.np_complex)
+        out = self.plan(1, y.shape[0]).execute(yn)
+        return torch.from_numpy(out.reshape(y.shape[0], *self.im_size)).to(y.device)
 
 
-class _FinufftForward(torch.autograd.Function):
-    """Type-2 NUFFT on the CPU; the backward pass is the exact adjoint (type 1)."""
+class _PlanForward(torch.autograd.Function):
+    """Type-2 NUFFT through a plans object (finufft or cufinufft); backward = exact adjoint."""
 
     @staticmethod
-    def forward(ctx: Any, x: Tensor, plans: _FinufftPlans) -> Tensor:  # type: ignore[override]
+    def forward(ctx: Any, x: Tensor, plans: Any) -> Tensor:  # type: ignore[override]
         ctx.plans = plans
-        return torch.from_numpy(plans.type2(x.detach().cpu().numpy())).to(x.device)
+        return plans.type2(x.detach())
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None]:  # type: ignore[override]
-        return _FinufftAdjoint.apply(grad, ctx.plans), None
+        return _PlanAdjoint.apply(grad, ctx.plans), None
 
 
-class _FinufftAdjoint(torch.autograd.Function):
-    """Type-1 NUFFT on the CPU; the backward pass is the exact adjoint (type 2)."""
+class _PlanAdjoint(torch.autograd.Function):
+    """Type-1 NUFFT through a plans object; backward = exact adjoint (type 2)."""
 
     @staticmethod
-    def forward(ctx: Any, y: Tensor, plans: _FinufftPlans) -> Tensor:  # type: ignore[override]
+    def forward(ctx: Any, y: Tensor, plans: Any) -> Tensor:  # type: ignore[override]
         ctx.plans = plans
-        return torch.from_numpy(plans.type1(y.detach().cpu().numpy())).to(y.device)
+        return plans.type1(y.detach())
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None]:  # type: ignore[override]
-        return _FinufftForward.apply(grad, ctx.plans), None
+        return _PlanForward.apply(grad, ctx.plans), None
 
 
 class _CufinufftPlans:  # pragma: no cover - needs a GPU with cufinufft
@@ -163,28 +165,6 @@ class _CufinufftPlans:  # pragma: no cover - needs a GPU with cufinufft
         return torch.as_tensor(out, device=y.device).reshape(y.shape[0], *self.im_size)
 
 
-class _CufinufftForward(torch.autograd.Function):  # pragma: no cover - needs a GPU
-    @staticmethod
-    def forward(ctx: Any, x: Tensor, plans: _CufinufftPlans) -> Tensor:  # type: ignore[override]
-        ctx.plans = plans
-        return plans.type2(x.detach())
-
-    @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None]:  # type: ignore[override]
-        return _CufinufftAdjoint.apply(grad, ctx.plans), None
-
-
-class _CufinufftAdjoint(torch.autograd.Function):  # pragma: no cover - needs a GPU
-    @staticmethod
-    def forward(ctx: Any, y: Tensor, plans: _CufinufftPlans) -> Tensor:  # type: ignore[override]
-        ctx.plans = plans
-        return plans.type1(y.detach())
-
-    @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None]:  # type: ignore[override]
-        return _CufinufftForward.apply(grad, ctx.plans), None
-
-
 class NUFFT(LinearOperator):
     """Non-uniform FFT (type 2 forward, type 1 adjoint) at fixed sample positions.
 
@@ -209,7 +189,7 @@ class NUFFT(LinearOperator):
                  eps: float = 1e-6, dtype: torch.dtype = torch.complex64) -> None:
         im_size = tuple(int(n) for n in im_size)
         if omega.ndim != 2 or omega.shape[0] != len(im_size):
-            raise ValueError(f"omega must have shape ({len(im_size)}, K), got {tuple(omega.shape)}")
+            raise InputError(f"NUFFT: omega must have shape ({len(im_size)}, K), got {tuple(omega.shape)}")
         super().__init__(im_size, (omega.shape[1],))
         self.im_size = im_size
         self.dtype = dtype
@@ -234,10 +214,8 @@ class NUFFT(LinearOperator):
         if self.n_samples == 0 or math.prod(lead) == 0:
             return x.new_zeros((*lead, self.n_samples), dtype=self.dtype)
         xb = x.reshape(math.prod(lead), *self.im_size).to(self.dtype)
-        if self.backend == "finufft":
-            y = _FinufftForward.apply(xb, self._plans)
-        elif self.backend == "cufinufft":  # pragma: no cover
-            y = _CufinufftForward.apply(xb, self._plans)
+        if self.backend in ("finufft", "cufinufft"):
+            y = _PlanForward.apply(xb, self._plans)
         else:
             y = self._kb_forward(xb[:, None], self.omega)[:, 0]
         return y.reshape(*lead, self.n_samples)
@@ -247,10 +225,8 @@ class NUFFT(LinearOperator):
         if self.n_samples == 0 or math.prod(lead) == 0:
             return y.new_zeros((*lead, *self.im_size), dtype=self.dtype)
         yb = y.reshape(math.prod(lead), self.n_samples).to(self.dtype)
-        if self.backend == "finufft":
-            x = _FinufftAdjoint.apply(yb, self._plans)
-        elif self.backend == "cufinufft":  # pragma: no cover
-            x = _CufinufftAdjoint.apply(yb, self._plans)
+        if self.backend in ("finufft", "cufinufft"):
+            x = _PlanAdjoint.apply(yb, self._plans)
         else:
             x = self._kb_adjoint(yb[:, None], self.omega)[:, 0]
         return x.reshape(*lead, *self.im_size)
