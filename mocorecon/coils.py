@@ -28,6 +28,8 @@ from .geometry.rotations import axis_angle_to_matrix, matrix_to_quaternion
 __all__ = [
     "walsh_maps",
     "object_mask",
+    "dilate",
+    "upsample_centered",
     "resample_maps",
     "motion_states",
     "MotionStates",
@@ -60,15 +62,43 @@ def _box(x: Tensor, size: int, stride: int) -> Tensor:
 def object_mask(coil_images: Tensor, *, threshold: float = 0.05, dilate_voxels: int = 4) -> Tensor:
     """A generous support mask from coil images (C, *N): smoothed root-sum-of-squares above
     ``threshold`` times its maximum, dilated by ``dilate_voxels``. Returns bool (*N)."""
-    nd = coil_images.ndim - 1
     sos = torch.sqrt((coil_images.abs() ** 2).sum(0))
     sos = _box(sos[None].float(), 5, 1)[0]
     mask = sos > threshold * sos.max()
-    if dilate_voxels > 0:
-        pool = F.max_pool3d if nd == 3 else F.max_pool2d
-        k = 2 * dilate_voxels + 1
-        mask = pool(mask[None, None].float(), kernel_size=k, stride=1, padding=dilate_voxels)[0, 0] > 0
-    return mask
+    return dilate(mask, dilate_voxels)
+
+
+def dilate(mask: Tensor, voxels: int) -> Tensor:
+    """Binary dilation of a bool mask (*N) by a box of half-width ``voxels`` (separable)."""
+    if voxels <= 0:
+        return mask
+    nd = mask.ndim
+    pool = F.max_pool3d if nd == 3 else F.max_pool2d
+    out = mask[None, None].float()
+    for axis in range(nd):
+        k, p = [1] * nd, [0] * nd
+        k[axis], p[axis] = 2 * voxels + 1, voxels
+        out = pool(out, kernel_size=tuple(k), stride=1, padding=tuple(p))
+    return out[0, 0] > 0
+
+
+def upsample_centered(x: Tensor, shape: tuple[int, ...]) -> Tensor:
+    """Resample (B, *Nc) from a coarse grid to (B, *shape) spanning the same FOV, with the
+    fftshift convention on both (index ``N//2`` at the centre); linear, border-clamped.
+    Complex input is resampled as real and imaginary parts."""
+    Nc = x.shape[1:]
+    cplx = torch.is_complex(x)
+    src = torch.view_as_real(x).movedim(-1, 1).reshape(x.shape[0] * 2, *Nc) if cplx else x
+    coords = []
+    for n, nc in zip(shape, Nc):
+        i = torch.arange(n, dtype=torch.float64, device=x.device)
+        j = (i - n // 2) * nc / n + nc // 2  # coarse index at the same position
+        coords.append(-1 + 2 * j / max(nc - 1, 1))
+    grid = torch.stack(torch.meshgrid(*coords, indexing="ij")[::-1], dim=-1)[None].float()
+    out = F.grid_sample(src[None].float(), grid, mode="bilinear", padding_mode="border", align_corners=True)[0]
+    if cplx:
+        out = torch.view_as_complex(out.reshape(x.shape[0], 2, *shape).movedim(1, -1).contiguous()).to(x.dtype)
+    return out
 
 
 def normalize_maps(maps: Tensor, mask: Tensor | None = None) -> Tensor:

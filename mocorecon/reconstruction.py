@@ -23,7 +23,16 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .coils import COIL_MODES, motion_states, object_mask, resample_maps, walsh_maps
+from .coils import (
+    COIL_MODES,
+    dilate,
+    motion_states,
+    normalize_maps,
+    object_mask,
+    resample_maps,
+    upsample_centered,
+    walsh_maps,
+)
 from .errors import ConfigError, InputError
 from .kspace.augmented import augment_kspace, grid_box_mask, to_rad_per_voxel
 from .operators.cartesian import CartesianSenseOp
@@ -161,12 +170,23 @@ def estimate_coil_maps(y: Tensor, omega: Tensor, im_size: tuple[int, ...], *, ba
     maps : Tensor (C, *N)
     mask : Tensor of bool (*N)
     """
-    w = _calibration_window(omega, lines or im_size, calibration_size)
+    lines = lines or im_size
+    w = _calibration_window(omega, lines, calibration_size)
     keep = w > 1e-6
-    nufft = NUFFT(im_size, omega[:, keep], backend=backend, dtype=dtype)
+    # The low-resolution image is band-limited: compute it, and the maps, on a coarse grid over
+    # the same FOV (twice the Nyquist rate of the window), then interpolate. This keeps map
+    # estimation cheap at any matrix size.
+    coarse = tuple(min(g, 2 * math.ceil(g * min(calibration_size, n) / n)) for g, n in zip(im_size, lines))
+    scale = torch.tensor([g / c for g, c in zip(im_size, coarse)], dtype=omega.dtype, device=omega.device)
+    nufft = NUFFT(coarse, omega[:, keep] * scale[:, None], backend=backend, dtype=dtype)
     low = nufft.adjoint(y[:, keep] * w[keep].to(dtype))
-    mask = object_mask(low, dilate_voxels=dilate_voxels)
-    return walsh_maps(low, mask=mask), mask
+    factor = max(g / c for g, c in zip(im_size, coarse))
+    mask_c = object_mask(low, dilate_voxels=0)
+    maps_c = walsh_maps(low, mask=torch.ones(coarse, dtype=torch.bool, device=low.device))
+    sos = upsample_centered(mask_c[None].float(), im_size)[0]
+    mask = dilate(sos > 0.25, dilate_voxels + int(math.ceil(factor)))
+    maps = upsample_centered(maps_c, im_size)
+    return normalize_maps(maps, mask), mask
 
 
 def _on_grid_indices(omega: Tensor, im_size: tuple[int, ...]) -> Tensor | None:

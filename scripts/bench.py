@@ -192,17 +192,24 @@ def main(argv: list[str] | None = None) -> int:
     phi = aug.phi[inside].to(dev)
     maps = rec.coil_maps[0]
     x = rec.image.to(torch.complex64)
+    print(f"# recon done in {res['total_s']:.1f} s; timing the normal operators", flush=True)
     for b in backends:
         E = EncodingOperator(maps, omega, phi, backend=b)
         if b == backends[0]:
+            # Shared machines are noisy: time floor and Toeplitz interleaved, keep the best of each.
             E.toeplitz_normal()
-            res["toeplitz_iter_s"] = _timeit(lambda E=E: E.normal(x), 3, dev)
+            floors, toeps = [res["floor_iter_s"]], []
+            for _ in range(3):
+                toeps.append(_timeit(lambda E=E: E.normal(x), 2, dev))
+                floors.append(_fft_floor(C, N, dev))
+            res["floor_iter_s"], res["toeplitz_iter_s"] = min(floors), min(toeps)
         reps = 2 if b != "torchkbnufft" else 1
         res["nufft_pair_iter_s"][b] = _timeit(lambda E=E: E.adjoint(E(x)), reps, dev)
         del E
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
     if not args.no_bart and dev.type == "cpu":
+        print("# running bart pics", flush=True)
         bart = run_bart(prob, maps.cpu(), rec.stats["lambda_abs"], args.iterations)
         if bart is not None and "bart_s" in bart:
             res["bart_s"] = bart["bart_s"]

@@ -2,9 +2,9 @@
 
 For sample positions ``omega`` (rad/voxel) and weights ``w``, ``F^H W F x`` is the linear
 convolution of ``x`` with ``K[m] = sum_j w_j exp(+i omega_j . m)``, ``m`` in ``[-N, N-1]``.
-Embedding it in a circular convolution on the ``2N`` grid makes it two FFTs per coil. Without autograd, the padded
-input and the spectrum live in buffers that are reused across calls and the FFTs run in
-place, which keeps an iteration within about 1.3x of two bare FFTs per coil.
+Embedding it in a circular convolution on the ``2N`` grid makes it two FFTs per coil. Without autograd, the padded input
+lives in a buffer reused across calls, so an iteration costs little more than two bare FFTs
+per coil (see ``scripts/bench.py``).
 """
 
 from __future__ import annotations
@@ -76,24 +76,27 @@ class ToeplitzNormal(LinearOperator):
         out = torch.stack([self._forward_workspace(v) for v in xb])
         return out.reshape(*lead, *self.im_size)
 
-    def _workspace(self, n: int, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
-        """Zero-padded input buffer and FFT buffer, (n, *2N), reused across calls."""
+    def _workspace(self, n: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+        """Zero-padded input buffer (n, *2N), reused across calls: only its first octant is
+        ever written, so the rest stays zero."""
         ws = getattr(self, "_ws", None)
-        if ws is None or ws[0].shape[0] != n or ws[0].dtype != dtype or ws[0].device != device:
-            grid2 = tuple(2 * m for m in self.im_size)
-            pad = torch.zeros(n, *grid2, dtype=dtype, device=device)
-            ws = (pad, torch.empty_like(pad))
+        if ws is None or ws.shape[0] != n or ws.dtype != dtype or ws.device != device:
+            ws = torch.zeros(n, *(2 * m for m in self.im_size), dtype=dtype, device=device)
             self._ws = ws
         return ws
 
     def _forward_workspace(self, x: Tensor) -> Tensor:
-        """One image (*N): buffers are reused and FFTs run in place (no autograd)."""
+        """One image (*N) without autograd: the padded input buffer is reused.
+
+        The FFTs allocate their outputs: measured on the 2-core CPU, writing into preallocated
+        outputs (``out=``) is slower at 128^3 (an extra copy), and no faster at 64^3.
+        """
         nd = len(self.im_size)
         dims = tuple(range(-nd, 0))
         crop = (slice(None),) + tuple(slice(0, m) for m in self.im_size)
         out = torch.zeros_like(x)
         chunk = min(self.coil_chunk, self.maps.shape[1])
-        pad, spec = self._workspace(chunk, x.dtype, x.device)
+        pad = self._workspace(chunk, x.dtype, x.device)
         for s in range(self.maps.shape[0]):
             kern = self.kernels[s]
             for c0 in range(0, self.maps.shape[1], chunk):
@@ -102,9 +105,9 @@ class ToeplitzNormal(LinearOperator):
                 torch.mul(m, x, out=pad[crop][:c])
                 if c < chunk:
                     pad[c:].zero_()
-                torch.fft.fftn(pad, dim=dims, out=spec)
+                spec = torch.fft.fftn(pad, dim=dims)
                 spec.mul_(kern)
-                torch.fft.ifftn(spec, dim=dims, out=spec)
+                spec = torch.fft.ifftn(spec, dim=dims)
                 out += (spec[crop][:c] * m.conj()).sum(0)
         return out
 
