@@ -149,12 +149,11 @@ def walsh_maps(coil_images: Tensor, *, kernel_size: int | None = None, stride: i
     pooled = _box(flat.float(), kernel_size | 1, stride)
     Nc = pooled.shape[1:]
     pooled = pooled.reshape(C * C, 2, *Nc).movedim(1, -1).contiguous()
-    Rc = torch.view_as_complex(pooled).reshape(C, C, -1).permute(2, 0, 1)  # (V, C, C)
-    v = torch.ones(Rc.shape[0], C, 1, dtype=Rc.dtype, device=Rc.device) / C**0.5
-    v = v[..., 0]  # (V, C)
+    Rc = torch.view_as_complex(pooled).reshape(C, C, -1).permute(2, 0, 1).contiguous()  # (V, C, C)
+    v = torch.full((Rc.shape[0], C), C**-0.5, dtype=Rc.dtype, device=Rc.device)
     for _ in range(power_iterations):
         v = (Rc * v[:, None, :]).sum(-1)  # batched 'vij,vj->vi' without tiny-matrix bmm
-        v = v / torch.linalg.vector_norm(v, dim=1, keepdim=True).clamp_min(1e-30)
+        v = v * torch.rsqrt(torch.view_as_real(v).square().sum((-1, -2)).clamp_min(1e-30))[:, None]
     ref = (imgs.abs() ** 2).reshape(C, -1).sum(1).argmax()
     phase = v[:, ref] / v[:, ref].abs().clamp_min(1e-30)
     v = (v * phase.conj()[:, None]).T.reshape(C, *Nc)
