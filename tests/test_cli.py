@@ -212,3 +212,17 @@ def test_inputs_are_never_modified(dataset: Path, tmp_path: Path, capsys: pytest
     assert rc == 0
     after = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in src.iterdir() if p.is_file()}
     assert after == before
+
+
+@pytest.mark.slow
+def test_demo_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc, stdout, _ = _run(["demo", str(tmp_path / "demo"), "--iterations", "4"], capsys)
+    assert rc == 0
+    png = tmp_path / "demo" / "demo_comparison.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for name in ("motion_free", "uncorrected", "corrected"):
+        assert (tmp_path / "demo" / f"{name}.nii.gz").exists()
+    rows = {line.split()[0]: float(line.split()[1]) for line in stdout.splitlines()
+            if line.split() and line.split()[0] in ("motion-free", "uncorrected", "corrected")}
+    assert rows["corrected"] < rows["uncorrected"] - 0.1  # NRMSE: the correction shows
+    assert "NRMSE" in stdout and "SSIM" in stdout
