@@ -143,3 +143,11 @@ def dft_matrix(im_size: Sequence[int], omega: Any) -> np.ndarray:
     """
     om = np.asarray(omega.detach().cpu() if isinstance(omega, Tensor) else omega, dtype=np.float64)
     return np.exp(-1j * (om.T @ grid_positions(im_size)))
+
+
+# Relative accuracy against the exact DFT: finufft is asked for eps=1e-6; torchkbnufft's
+# default Kaiser-Bessel table (6 neighbours, 2x grid) gives about 1e-3.
+DFT_TOL = {"finufft": 1e-5, "torchkbnufft": 1e-2}
+# Dot-test tolerance: finufft's type 1 and type 2 are each accurate to eps, so they are
+# adjoint to about eps; torchkbnufft's interpolation and its adjoint share one table.
+ADJ_TOL = {"finufft": 1e-5, "torchkbnufft": 1e-5}

@@ -15,6 +15,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from operator_checks import (
+    ADJ_TOL,
+    DFT_TOL,
     check_adjoint,
     check_linearity,
     check_normal,
@@ -28,8 +30,6 @@ from mocorecon.kspace import augment_kspace, cartesian_kspace, grid_box_mask, to
 from mocorecon.operators import CartesianSenseOp, EncodingOperator, available_backends, fftc, ifftc
 
 CPU_BACKENDS = available_backends("cpu")
-DFT_TOL = {"finufft": 1e-5, "torchkbnufft": 1e-2}
-ADJ_TOL = {"finufft": 1e-5, "torchkbnufft": 1e-5}
 
 
 def _case(im_size, C, S, K, seed, with_phase=True):

@@ -8,6 +8,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from operator_checks import (
+    ADJ_TOL,
+    DFT_TOL,
     check_adjoint,
     check_linearity,
     check_normal,
@@ -20,12 +22,6 @@ from mocorecon.errors import ConfigError
 from mocorecon.operators import NUFFT, available_backends, resolve_backend
 
 CPU_BACKENDS = available_backends("cpu")
-# Relative accuracy against the exact DFT: finufft is asked for eps=1e-6; torchkbnufft's
-# default Kaiser-Bessel table (6 neighbours, 2x grid) gives about 1e-3.
-DFT_TOL = {"finufft": 1e-5, "torchkbnufft": 1e-2}
-# Dot-test tolerance: finufft's type 1 and type 2 are each accurate to eps, so they are
-# adjoint to about eps; torchkbnufft's interpolation and its adjoint share one table.
-ADJ_TOL = {"finufft": 1e-5, "torchkbnufft": 1e-5}
 
 SIZES_2D = [(12, 10), (11, 9), (9, 12)]
 SIZES_3D = [(8, 6, 10), (7, 6, 5)]
