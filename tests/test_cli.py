@@ -226,3 +226,21 @@ def test_demo_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
             if line.split() and line.split()[0] in ("motion-free", "uncorrected", "corrected")}
     assert rows["corrected"] < rows["uncorrected"] - 0.1  # NRMSE: the correction shows
     assert "NRMSE" in stdout and "SSIM" in stdout
+
+
+def test_affine_log_is_refused_with_its_name(dataset: Path, tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """The pipeline interpolates rigid poses only: an affine 'matrices' log is a clear error."""
+    from mocorecon.io.tracking import read_tracking
+
+    log = read_tracking(str(dataset / "motion.csv"), "csv")
+    rows = []
+    for t, P in zip(log.times_s, log.poses):
+        P = P.copy()
+        P[0, 0] *= 1.05  # a scaling: affine, not rigid
+        rows.append(" ".join(f"{v:.17g}" for v in [t, *P.reshape(-1)]))
+    bad = tmp_path / "affine.txt"
+    bad.write_text("\n".join(rows) + "\n")
+    rc, err = _err(["recon", str(dataset / "recon.yaml"), "--tracking", str(bad), "--tracking-format", "matrices",
+                    "--out", str(tmp_path / "o.nii.gz")], capsys)
+    assert rc == 1 and "affine.txt" in err and "rigid" in err
