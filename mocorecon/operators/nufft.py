@@ -67,33 +67,48 @@ def _real_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.complex128 else torch.float32
 
 
-class _FinufftPlans:
-    """finufft plans for one set of points, cached by (type, number of transforms)."""
+class _Plans:
+    """Plans of a finufft-like library for one set of points, cached by (type, transforms).
 
-    def __init__(self, im_size: tuple[int, ...], omega: Tensor, eps: float, dtype: torch.dtype):
-        import finufft
+    Subclasses set ``lib`` (the module with ``Plan``), ``points`` (one array per dimension,
+    rad/voxel) and ``opts`` (extra ``Plan`` options), and convert tensors in ``type1/type2``.
+    """
 
-        self._finufft = finufft
+    lib: Any
+    points: list[Any]
+    opts: dict[str, Any]
+
+    def __init__(self, im_size: tuple[int, ...], eps: float, dtype: torch.dtype) -> None:
         self.im_size = im_size
         self.eps = eps
-        self.np_complex = np.complex128 if dtype == torch.complex128 else np.complex64
-        real = np.float64 if dtype == torch.complex128 else np.float32
-        self.points = [np.ascontiguousarray(o, dtype=real) for o in omega.detach().cpu().numpy()]
+        self.dtype = dtype
         self._plans: dict[tuple[int, int], Any] = {}
-        # Threads cost more than they bring on tiny problems (milliseconds per call).
-        small = len(self.points[0]) * math.prod(im_size) < 2e6
-        self._opts: dict[str, Any] = {"nthreads": 1} if small else {}
 
     def plan(self, nufft_type: int, n_trans: int) -> Any:
         key = (nufft_type, n_trans)
         if key not in self._plans:
-            p = self._finufft.Plan(nufft_type, self.im_size, n_trans=n_trans, eps=self.eps,
-                                   isign=-1 if nufft_type == 2 else 1,
-                                   dtype="complex128" if self.np_complex == np.complex128
-                                   else "complex64", **self._opts)
+            p = self.lib.Plan(nufft_type, self.im_size, n_trans=n_trans, eps=self.eps,
+                              isign=-1 if nufft_type == 2 else 1,
+                              dtype="complex128" if self.dtype == torch.complex128 else "complex64", **self.opts)
             p.setpts(*self.points)
             self._plans[key] = p
         return self._plans[key]
+
+
+class _FinufftPlans(_Plans):
+    """finufft on the CPU, through numpy."""
+
+    def __init__(self, im_size: tuple[int, ...], omega: Tensor, eps: float, dtype: torch.dtype):
+        import finufft
+
+        super().__init__(im_size, eps, dtype)
+        self.lib = finufft
+        self.np_complex = np.complex128 if dtype == torch.complex128 else np.complex64
+        real = np.float64 if dtype == torch.complex128 else np.float32
+        self.points = [np.ascontiguousarray(o, dtype=real) for o in omega.detach().cpu().numpy()]
+        # Threads cost more than they bring on tiny problems (milliseconds per call).
+        small = len(self.points[0]) * math.prod(im_size) < 2e6
+        self.opts = {"nthreads": 1} if small else {}
 
     def type2(self, x: Tensor) -> Tensor:
         """(B, *im_size) -> (B, K), on the CPU through numpy."""
@@ -134,27 +149,16 @@ class _PlanAdjoint(torch.autograd.Function):
         return _PlanForward.apply(grad, ctx.plans), None
 
 
-class _CufinufftPlans:  # pragma: no cover - needs a GPU with cufinufft
+class _CufinufftPlans(_Plans):  # pragma: no cover - needs a GPU with cufinufft
+    """cufinufft on CUDA tensors."""
+
     def __init__(self, im_size: tuple[int, ...], omega: Tensor, eps: float, dtype: torch.dtype):
         import cufinufft
 
-        self._cufinufft = cufinufft
-        self.im_size = im_size
-        self.eps = eps
-        self.dtype = dtype
+        super().__init__(im_size, eps, dtype)
+        self.lib = cufinufft
         self.points = [o.contiguous().to(_real_dtype(dtype)) for o in omega.detach()]
-        self._plans: dict[tuple[int, int], Any] = {}
-
-    def plan(self, nufft_type: int, n_trans: int) -> Any:
-        key = (nufft_type, n_trans)
-        if key not in self._plans:
-            p = self._cufinufft.Plan(nufft_type, self.im_size, n_trans=n_trans, eps=self.eps,
-                                     isign=-1 if nufft_type == 2 else 1,
-                                     dtype="complex128" if self.dtype == torch.complex128
-                                     else "complex64")
-            p.setpts(*self.points)
-            self._plans[key] = p
-        return self._plans[key]
+        self.opts = {}
 
     def type2(self, x: Tensor) -> Tensor:
         out = self.plan(2, x.shape[0]).execute(x.contiguous().to(self.dtype))
