@@ -120,7 +120,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _cmd_recon(args: argparse.Namespace, progress: Progress) -> int:
-    from ..pipeline.config import _resolve, config_from_dict, load_config
+    from ..pipeline.config import config_from_dict, load_config
     from ..pipeline.run import reconstruct
 
     ov = _overrides(args)
@@ -129,7 +129,7 @@ def _cmd_recon(args: argparse.Namespace, progress: Progress) -> int:
     else:
         if "kspace" not in ov:
             raise ConfigError("recon: give a CONFIG.yaml or --kspace")
-        cfg = config_from_dict({k: _resolve(k, v, Path.cwd()) for k, v in ov.items()}, source="command line")
+        cfg = config_from_dict(ov, source="command line", base=Path.cwd())
     t = time.perf_counter()
     res = reconstruct(cfg, write=True, progress=progress.cg)
     s = res.stats

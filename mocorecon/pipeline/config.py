@@ -243,14 +243,15 @@ def load_config(path: str | os.PathLike[str], overrides: dict[str, Any] | None =
     if "jobs" in data:
         raise ConfigError(f"{path}: this is a batch file (it has 'jobs'); use 'mocorecon batch'")
     base = path.resolve().parent
-    merged = {k: _resolve(k, v, base) for k, v in data.items()}
+    merged = dict(data)  # file values resolve against base in config_from_dict
     for k, v in (overrides or {}).items():
         merged[k] = _resolve(k, v, Path.cwd())
     return config_from_dict(merged, source=str(path), base=base)
 
 
 def _resolve(key: str, value: Any, base: Path) -> Any:
-    """Resolve a relative path value against ``base`` (non-path values pass through)."""
+    """Resolve a relative path value against ``base`` (non-path values pass through); used for
+    overrides, which are relative to the current directory, not to the YAML file."""
     if key in _PATH_KEYS | {"cross_calibration"} and isinstance(value, str) and value:
         p = Path(os.path.expanduser(value))
         return str(p if p.is_absolute() else base / p)
@@ -298,7 +299,7 @@ def load_batch(path: str | os.PathLike[str], overrides: dict[str, Any] | None = 
         if name in names:
             raise ConfigError(f"{where}: duplicate job name '{name}'")
         names.add(name)
-        merged = {k: _resolve(k, v, base) for k, v in {**defaults, **job}.items()}
+        merged = {**defaults, **job}  # resolved against the batch file's folder below
         for k, v in (overrides or {}).items():
             merged[k] = _resolve(k, v, Path.cwd())
         try:
