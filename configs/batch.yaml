@@ -15,7 +15,7 @@ jobs:
   - name: sub-02
     kspace: ../data/sub-02.h5
     tracking: ../data/sub-02.log
-    tracking_format: xpace
+    tracking_format: xpace         # no cross_calibration: the patient-position default (in the sidecar's warnings)
     output: ../out/sub-02_moco.nii.gz
   - name: sub-02-uncorrected
     kspace: ../data/sub-02.h5

@@ -3,8 +3,9 @@
 kspace: ../data/scan.h5            # ISMRMRD HDF5 (opened read-only)
 tracking: ../data/motion.csv       # motion log (csv: time,tx,ty,tz,qw,qx,qy,qz; xpace; matrices)
 tracking_format: auto              # auto | csv | xpace | matrices
-cross_calibration: ../data/xcal.txt  # patient_from_device 4x4 (file or inline list); omit: identity
-                                   # (xpace: derived from the header's patientPosition)
+cross_calibration: ../data/xcal.txt  # patient_from_device 4x4 (file, inline list, or identity);
+                                   # required for csv and matrices logs (a silent identity is wrong);
+                                   # xpace: omit it for the header's patientPosition default
 clock_offset: 0.0                  # s; log time + clock_offset = scanner time
 tick: 0.0025                       # s per acquisition_time_stamp tick
 reference_time: first_readout      # or a scanner time in s
@@ -12,9 +13,9 @@ out_of_range: error                # error | clamp: readouts outside the log
 motion_correction: true
 output: ../out/scan_moco.nii.gz    # .nii or .nii.gz; sidecar scan_moco.json next to it
 complex: false                     # complex64 output instead of magnitude float32
-motion_plot: ../out/scan_motion.png
-iterations: 30                     # CG iterations
-tolerance: 1.0e-6                  # CG relative residual
+motion_plot: ../out/scan_motion.png  # .png
+iterations: 30                     # CG iterations (>= 1)
+tolerance: 1e-6                    # CG relative residual (> 0)
 lambda: 1.0e-3                     # Tikhonov weight relative to diag(E^H E)
 backend: auto                      # auto | finufft | cufinufft | torchkbnufft
 device: cpu                        # cpu | cuda | auto

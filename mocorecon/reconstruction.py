@@ -1,4 +1,4 @@
-"""Motion-corrected reconstruction from k-space samples (no I/O).
+"""Motion-corrected reconstruction from k-space samples (no I/O): the app layer.
 
 :func:`reconstruct_samples` takes samples, their nominal logical-frame k-space positions and
 one logical-frame motion matrix per readout, and solves the augmented SENSE problem
@@ -6,10 +6,23 @@ one logical-frame motion matrix per readout, and solves the augmented SENSE prob
     (E^H E + lambda_abs I) x = E^H y,    E = Phase . NUFFT(R^T k) . C
 
 with conjugate gradients on the Toeplitz normal operator. The image is the object in its
-reference pose on the nominal grid (DESIGN sections 3-4).
+reference pose on the nominal grid (DESIGN sections 3-4). The steps, each in its own module:
 
-``lam`` is relative: ``lambda_abs = lam * K`` with ``K`` the number of kept samples, which
-is the diagonal of ``E^H E`` for maps with ``sum_c |C_c|^2 = 1``.
+1. augmented k-space ``B^T k4`` (:mod:`mocorecon.kspace.augmented`);
+2. coil maps from the data (:mod:`mocorecon.coils.calibration`, ESPIRiT by default) and the
+   coil model under motion (:mod:`mocorecon.coils.motion_model`);
+3. the encoding operator and its Toeplitz normal operator (:mod:`mocorecon.operators`), or
+   masked FFTs for motion-free Cartesian data;
+4. CG (:mod:`mocorecon.solvers.cg`).
+
+Scale: the recon is linear in the data. The samples are divided by their root-mean-square
+(computed in float64) before any float32 step and the image is multiplied back at the end,
+so files at any scale (raw ADC units, whitened SNR units) give the same image up to the
+factor, without float32 overflow or underflow.
+
+``lam`` is relative to the diagonal of ``E^H E``: ``lambda_abs = lam * mean over the support
+of sum_s K_s sum_c |C_sc|^2`` (``K_s`` kept samples of state ``s``), which is ``lam * K`` for
+maps with ``sum_c |C_c|^2 = 1`` and scales with user-supplied maps.
 """
 
 from __future__ import annotations
@@ -20,27 +33,22 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from .coils import (
-    COIL_MODES,
-    dilate,
-    motion_states,
-    normalize_maps,
-    object_mask,
-    resample_maps,
-    upsample_centered,
-    walsh_maps,
-)
+from .coils.calibration import COIL_MAP_METHODS, calibration_pose, estimate_coil_maps
+from .coils.motion_model import COIL_MODES, reference_maps
+from .coils.resample import normalize_maps
 from .errors import ConfigError, InputError
 from .kspace.augmented import augment_kspace, grid_box_mask, to_rad_per_voxel
-from .operators.cartesian import CartesianSenseOp
+from .motion.states import motion_states
+from .operators.cartesian import CartesianSenseOp, grid_samples
 from .operators.encoding import EncodingOperator
-from .operators.nufft import NUFFT, resolve_backend
+from .operators.nufft import resolve_backend
 from .solvers.cg import cg
 
-__all__ = ["ReconOptions", "ReconResult", "reconstruct_samples", "estimate_coil_maps"]
+__all__ = ["ReconOptions", "ReconResult", "reconstruct_samples", "resolve_device"]
 
 
 @dataclass
@@ -52,27 +60,24 @@ class ReconOptions:
     lam : float
         Tikhonov weight relative to the diagonal of ``E^H E`` (see module docstring).
     max_iterations : int
-        CG iteration cap.
+        CG iteration cap (>= 1).
     tolerance : float
-        CG stop on the relative residual.
+        CG stop on the relative residual (> 0).
     backend : str
         NUFFT backend: ``auto`` (fastest available), ``finufft``, ``cufinufft``, ``torchkbnufft``.
     coil_mode : str
-        How scanner-fixed coil maps enter the model of a moving object:
-        ``static`` (maps used as estimated: coils move with the object),
-        ``dominant`` (maps resampled with the median motion state; exact for inter-scan motion),
-        ``states`` (readouts binned into motion states, each with its own resampled maps and
-        Toeplitz kernel), ``auto`` (``states`` with as few states as keep every readout within
-        ``state_tolerance_mm`` of its state, at most ``max_states``; one state when motion is
-        small). Default ``auto``.
+        How scanner-fixed coil maps enter the model of a moving object (see
+        :mod:`mocorecon.coils.motion_model`): ``static``, ``dominant``, ``states`` or ``auto``
+        (``dominant``; see :func:`_auto_coil_mode` for why ``states`` is not picked).
+    coil_maps_method : str
+        ``auto`` (ESPIRiT where a fully sampled calibration region exists, else Walsh),
+        ``espirit`` or ``walsh``.
     max_states, state_tolerance_mm, state_radius_mm :
-        Motion-state binning parameters (see :func:`mocorecon.coils.motion_states`).
+        Motion-state binning (see :func:`mocorecon.motion.states.motion_states`).
     toeplitz : bool
         Use the Toeplitz normal operator (else a NUFFT pair per iteration).
     calibration_size : int
-        Width (in k-space lines) of the central region used to estimate coil maps.
-    mask_dilation : int, optional
-        Extra dilation (voxels) of the coil-map support; default grows with the motion.
+        Width (in recon k-space lines) of the central region used to estimate coil maps.
     device : str
         ``cpu``, ``cuda`` or ``auto``.
     dtype : torch.dtype
@@ -84,22 +89,27 @@ class ReconOptions:
     tolerance: float = 1e-6
     backend: str = "auto"
     coil_mode: str = "auto"
+    coil_maps_method: str = "auto"
     max_states: int = 4
     state_tolerance_mm: float = 2.0
     state_radius_mm: float = 60.0
     toeplitz: bool = True
     calibration_size: int = 24
-    mask_dilation: int | None = None
     device: str = "cpu"
     dtype: torch.dtype = torch.complex64
 
     def validate(self) -> None:
         if self.coil_mode not in COIL_MODES:
             raise ConfigError(f"coil_mode {self.coil_mode!r}: choose one of {', '.join(COIL_MODES)}")
+        if self.coil_maps_method not in COIL_MAP_METHODS:
+            raise ConfigError(f"coil_maps_method {self.coil_maps_method!r}: choose one of "
+                              f"{', '.join(COIL_MAP_METHODS)}")
         if not (self.lam >= 0 and math.isfinite(self.lam)):
             raise ConfigError(f"lambda must be finite and >= 0, got {self.lam}")
-        if self.max_iterations < 0:
-            raise ConfigError(f"iterations must be >= 0, got {self.max_iterations}")
+        if self.max_iterations < 1:
+            raise ConfigError(f"iterations must be >= 1, got {self.max_iterations}")
+        if not (self.tolerance > 0 and math.isfinite(self.tolerance)):
+            raise ConfigError(f"tolerance must be > 0, got {self.tolerance}")
         if self.max_states < 1:
             raise ConfigError(f"max_states must be >= 1, got {self.max_states}")
         if self.calibration_size < 2:
@@ -113,12 +123,13 @@ class ReconResult:
     Attributes
     ----------
     image : Tensor (*N), complex
-        Reconstruction on the grid (logical frame, fftshift convention).
+        Reconstruction on the grid (logical frame, fftshift convention), in the data's units.
     coil_maps : Tensor (S, C, *N)
         Maps used, per motion state (reference pose).
     stats : dict
         ``iterations``, ``residuals``, ``dropped_samples``, ``kept_samples``, ``backend``,
-        ``coil_mode``, ``motion_states``, ``lambda_abs``, ``timings_s`` (per stage).
+        ``coil_mode``, ``coil_maps``, ``motion_states``, ``lambda_abs``, ``data_scale``,
+        ``timings_s`` (per stage).
     """
 
     image: Tensor
@@ -136,83 +147,82 @@ def resolve_device(device: str) -> torch.device:
     return dev
 
 
-def _calibration_window(omega: Tensor, lines: tuple[int, ...], size: int) -> Tensor:
-    """Hann window over the central ``size`` k-space lines -> weights (K,).
+def _data_scale(y: Tensor) -> float:
+    """Root-mean-square magnitude of the samples, in float64 (overflow-safe), or 0."""
+    if y.numel() == 0:
+        return 0.0
+    a = y.abs().to(torch.float64)
+    peak = float(a.max())
+    if not math.isfinite(peak):
+        raise InputError("reconstruct: the k-space holds non-finite samples")
+    if peak == 0:
+        return 0.0
+    return peak * float(torch.sqrt(((a / peak) ** 2).mean()))
 
-    ``omega`` (ndim, K) is in rad/voxel; ``lines[d]`` is the number of lines spanning
-    ``[-pi, pi)`` along axis ``d`` of the *recon* matrix (with readout oversampling the solve
-    grid is longer along read, but the window must cover the same k-extent).
+
+def _auto_coil_mode(B: Tensor, opt: ReconOptions) -> str:
+    """The coil model ``auto`` uses: ``dominant``.
+
+    Measured on the validation suite (``mocorecon validate``; README, "Coil model"), the
+    per-state model does not beat one set of maps resampled with the dominant pose on any
+    scenario (the maps are smooth, so the exact model's gain is below the error of
+    resampling maps per state), while it costs a Toeplitz kernel and FFTs per state. So
+    ``auto`` never picks ``states``; it stays available as ``coil_mode: states``.
     """
-    w = torch.ones(omega.shape[1], dtype=omega.dtype, device=omega.device)
-    for d, n in enumerate(lines):
-        half = math.pi * min(size, n) / n  # rad/voxel
-        r = (omega[d].abs() / half).clamp(max=1.0)
-        w = w * torch.cos(0.5 * math.pi * r) ** 2
-    return w
+    return "dominant"
 
 
-def estimate_coil_maps(y: Tensor, omega: Tensor, im_size: tuple[int, ...], *, backend: str,
-                       calibration_size: int = 24, dilate_voxels: int = 4, lines: tuple[int, ...] | None = None,
-                       dtype: torch.dtype = torch.complex64) -> tuple[Tensor, Tensor]:
-    """Walsh maps from the k-space centre, in the frame of the given positions.
+@dataclass
+class _Calibration:
+    """Samples for coil-map estimation (scanner-fixed nominal positions)."""
 
-    Parameters
-    ----------
-    y : Tensor (C, K)
-        Samples.
-    omega : Tensor (ndim, K)
-        Their nominal positions in rad/voxel (scanner-fixed logical frame).
-    lines : tuple of int, optional
-        Lines per axis that ``calibration_size`` counts in (the recon matrix; default ``im_size``).
-
-    Returns
-    -------
-    maps : Tensor (C, *N)
-    mask : Tensor of bool (*N)
-    """
-    lines = lines or im_size
-    w = _calibration_window(omega, lines, calibration_size)
-    keep = w > 1e-6
-    # The low-resolution image is band-limited: compute it, and the maps, on a coarse grid over
-    # the same FOV (twice the Nyquist rate of the window), then interpolate. This keeps map
-    # estimation cheap at any matrix size.
-    coarse = tuple(min(g, 2 * math.ceil(g * min(calibration_size, n) / n)) for g, n in zip(im_size, lines))
-    scale = torch.tensor([g / c for g, c in zip(im_size, coarse)], dtype=omega.dtype, device=omega.device)
-    nufft = NUFFT(coarse, omega[:, keep] * scale[:, None], backend=backend, dtype=dtype)
-    low = nufft.adjoint(y[:, keep] * w[keep].to(dtype))
-    factor = max(g / c for g, c in zip(im_size, coarse))
-    mask_c = object_mask(low, dilate_voxels=0)
-    maps_c = walsh_maps(low, mask=torch.ones(coarse, dtype=torch.bool, device=low.device))
-    sos = upsample_centered(mask_c[None].float(), im_size)[0]
-    mask = dilate(sos > 0.25, dilate_voxels + int(math.ceil(factor)))
-    maps = upsample_centered(maps_c, im_size)
-    return normalize_maps(maps, mask), mask
+    y: Tensor  # (C, K)
+    omega: Tensor  # (nd, K) rad/voxel
+    readout: Tensor | None  # (K,) index into ``motion`` (None: no motion known)
+    motion: Tensor | None  # (Rm, nd+1, nd+1)
 
 
-def _on_grid_indices(omega: Tensor, im_size: tuple[int, ...]) -> Tensor | None:
-    """Integer Cartesian indices (ndim, K) if every position is on the grid, else None."""
-    n = torch.as_tensor(im_size, dtype=omega.dtype, device=omega.device)[:, None]
-    m = omega * n / (2 * math.pi)
-    mr = torch.round(m)
-    if (m - mr).abs().max() > 1e-4:
-        return None
-    idx = mr.long() + (n.long() // 2)
-    if (idx < 0).any() or (idx >= n.long()).any():
-        return None
-    return idx
+def _calibration_samples(y_all: Tensor, valid: Tensor, omega_nominal: Tensor, B: Tensor | None,
+                         calibration: tuple[Tensor, ...] | None, dv: Tensor, scale: float,
+                         opt: ReconOptions) -> _Calibration:
+    """Imaging samples plus calibration-only readouts, with the motion of each readout.
+
+    Calibration readouts without a motion are taken to be at the reference pose."""
+    dev = y_all.device
+    C, R, S = y_all.shape
+    nd = omega_nominal.shape[0]
+    ys, oms = [y_all[:, valid]], [omega_nominal]
+    readout = torch.arange(R, device=dev)[:, None].expand(R, S)[valid]
+    readouts = [readout]
+    motions = [B] if B is not None else []
+    if calibration is not None and calibration[0].shape[0]:
+        ck, kk = calibration[0], calibration[1]
+        Rc = ck.shape[0]
+        ys.append(ck.to(dev, opt.dtype).permute(1, 0, 2).reshape(C, -1) / scale)
+        oms.append(to_rad_per_voxel(kk.to(dev, torch.float64).reshape(-1, nd), dv).T)
+        readouts.append(R + torch.arange(Rc, device=dev)[:, None].expand(Rc, ck.shape[2]).reshape(-1))
+        if B is not None:
+            cm = calibration[2] if len(calibration) > 2 and calibration[2] is not None else \
+                torch.eye(nd + 1, dtype=torch.float64, device=dev).expand(Rc, nd + 1, nd + 1)
+            motions.append(torch.as_tensor(cm).to(dev, torch.float64))
+    return _Calibration(torch.cat(ys, 1), torch.cat(oms, 1).contiguous(),
+                        torch.cat(readouts) if B is not None else None,
+                        torch.cat(motions) if B is not None else None)
 
 
 def reconstruct_samples(
-    kspace: Tensor,
-    k_logical: Tensor,
+    kspace: Tensor | np.ndarray,
+    k_logical: Tensor | np.ndarray,
     *,
     matrix: tuple[int, ...],
     voxel_size_mm: Any,
-    motion: Tensor | None = None,
-    coil_maps: Tensor | None = None,
+    motion: Tensor | np.ndarray | None = None,
+    coil_maps: Tensor | np.ndarray | None = None,
     coil_maps_frame: str = "scanner",
-    sample_mask: Tensor | None = None,
-    calibration: tuple[Tensor, Tensor] | None = None,
+    sample_mask: Tensor | np.ndarray | None = None,
+    calibration: tuple[Any, ...] | None = None,
+    calibration_fallback: tuple[Tensor, Tensor] | None = None,
+    whitening: Tensor | np.ndarray | None = None,
     recon_matrix: tuple[int, ...] | None = None,
     options: ReconOptions | None = None,
     callback: Callable[[int, Tensor, Tensor], None] | None = None,
@@ -221,31 +231,43 @@ def reconstruct_samples(
 
     Parameters
     ----------
-    kspace : Tensor (R, C, S), complex
-        Samples of R readouts, C coils, S samples per readout (section-3 sign convention).
-    k_logical : Tensor (R, S, ndim)
+    kspace : Tensor or ndarray (R, C, S), complex
+        Samples of R readouts, C coils, S samples per readout (section-3 sign convention),
+        any scale.
+    k_logical : Tensor or ndarray (R, S, ndim)
         Nominal sample positions, rad/mm, logical frame (read, phase[, slice]).
     matrix : tuple of int (ndim,)
-        Reconstruction grid.
+        Reconstruction (solve) grid.
     voxel_size_mm : array-like (ndim,)
-    motion : Tensor (R, ndim+1, ndim+1), optional
-        Logical-frame motion ``B`` of every readout (None: no motion correction).
-    coil_maps : Tensor (C, *matrix), optional
-        User maps; estimated from the k-space centre if absent.
+    motion : Tensor or ndarray (R, ndim+1, ndim+1), optional
+        Logical-frame motion ``B`` of every readout (None: no motion correction). General
+        affine matrices are accepted; no Jacobian enters (spins are conserved, paper
+        Eqs. 14-15).
+    coil_maps : Tensor or ndarray (C, *matrix), optional
+        User maps (used at their own scale); estimated from the k-space if absent.
     coil_maps_frame : {"scanner", "reference"}
-        Frame of ``coil_maps``: ``scanner`` maps (like estimated ones) are resampled according
-        to ``coil_mode``; ``reference`` maps are used as given.
-    sample_mask : Tensor of bool (R, S), optional
+        Frame of ``coil_maps``: ``scanner`` maps (like estimated ones) follow ``coil_mode``;
+        ``reference`` maps are used as given.
+    sample_mask : Tensor or ndarray of bool (R, S), optional
         Samples to use (False: not acquired).
-    calibration : (Tensor (Rc, C, S), Tensor (Rc, S, ndim)), optional
-        Extra calibration-only readouts and their nominal positions (rad/mm): used, with the
-        imaging data, to estimate coil maps, but not in the data-consistency term.
+    calibration : tuple (Tensor (Rc, C, S), Tensor (Rc, S, ndim)[, Tensor (Rc, ndim+1, ndim+1)])
+        Calibration-only readouts, their nominal positions (rad/mm) and, optionally, their
+        motion: used to estimate coil maps, not in the data-consistency term.
+    calibration_fallback : (Tensor (C, K2), Tensor (ndim, K2)), optional
+        More calibration samples in the same units as ``kspace`` (nominal positions in
+        rad/voxel), used for ESPIRiT when they enlarge the fully sampled region (other
+        repetitions of an interleaved acquisition).
+    whitening : Tensor or ndarray (C, C), optional
+        The coil whitening ``W = L^-1`` already applied to ``kspace`` (and to user maps).
+        Maps estimated from the data are then normalised to unit root-sum-of-squares in the
+        receiver's own coil space (``sum_c |(L C)_c|^2 = 1``) and whitened, so the image
+        intensity is the same with or without whitening; only the noise weighting changes.
     recon_matrix : tuple of int, optional
         The matrix the output is cropped to (``matrix`` spans the encoded FOV, which is larger
         with oversampling); ``calibration_size`` counts its lines. Default ``matrix``.
     options : ReconOptions
     callback : callable, optional
-        ``callback(iteration, x, relative_residual)`` from CG.
+        ``callback(iteration, x, relative_residual)`` from CG (``x`` in normalised units).
 
     Returns
     -------
@@ -258,107 +280,143 @@ def reconstruct_samples(
     dev = resolve_device(opt.device)
     backend = resolve_backend(opt.backend, dev)
     im_size = tuple(int(n) for n in matrix)
+    lines = tuple(int(n) for n in (recon_matrix or im_size))
     nd = len(im_size)
+    kspace = torch.as_tensor(kspace)
+    k_logical = torch.as_tensor(k_logical)
     if k_logical.shape[-1] != nd or kspace.ndim != 3 or k_logical.shape[:2] != (kspace.shape[0], kspace.shape[2]):
         raise InputError(f"reconstruct: kspace {tuple(kspace.shape)} and k-space positions "
                          f"{tuple(k_logical.shape)} do not match a {nd}D grid")
     R, C, S = kspace.shape
-    dv = torch.as_tensor(voxel_size_mm, dtype=torch.float64)
+    dv = torch.as_tensor(voxel_size_mm, dtype=torch.float64).to(dev)
     k_nom = k_logical.to(dev, torch.float64)
-    y_all = kspace.to(dev, opt.dtype).permute(1, 0, 2)  # (C, R, S)
-    valid = torch.ones(R, S, dtype=torch.bool, device=dev) if sample_mask is None else sample_mask.to(dev)
+    valid = torch.ones(R, S, dtype=torch.bool, device=dev) if sample_mask is None \
+        else torch.as_tensor(sample_mask).to(dev)
     B = None if motion is None else torch.as_tensor(motion).to(dev, torch.float64)
     if B is not None and B.shape != (R, nd + 1, nd + 1):
         raise InputError(f"reconstruct: motion must have shape ({R}, {nd + 1}, {nd + 1}), "
                          f"got {tuple(B.shape)}")
 
-    if B is not None:
-        det = torch.linalg.det(B[:, :nd, :nd]).abs()
-        if ((det - 1).abs() > 1e-6).any():  # affine motion: s = |det F| e^{-i d.k} M0(F^T k)
-            y_all = y_all / det.to(y_all.real.dtype)[None, :, None]
+    # ---- scale, augmented k-space ---------------------------------------------------------
+    raw = kspace.to(dev)
+    scale = _data_scale(raw.permute(1, 0, 2)[:, valid])
+    if scale == 0:
+        raise InputError("reconstruct: every k-space sample is zero")
+    y_all = (raw.to(torch.complex128) / scale).to(opt.dtype).permute(1, 0, 2)  # (C, R, S), O(1)
     aug = augment_kspace(k_nom, B)
-    inside = grid_box_mask(aug.k_rotated, dv.to(dev)) & valid
+    inside = grid_box_mask(aug.k_rotated, dv) & valid
     dropped = int((valid & ~inside).sum())
     y = y_all[:, inside]  # (C, K)
-    omega = to_rad_per_voxel(aug.k_rotated[inside], dv.to(dev)).T.contiguous()  # (nd, K)
+    omega = to_rad_per_voxel(aug.k_rotated[inside], dv).T.contiguous()  # (nd, K)
     phi = aug.phi[inside]
     K = omega.shape[1]
     if K == 0:
         raise InputError("reconstruct: no samples left inside the grid's k-space box")
-    omega_nominal = to_rad_per_voxel(k_nom[valid], dv.to(dev)).T.contiguous()
+    omega_nominal = to_rad_per_voxel(k_nom[valid], dv).T.contiguous()
+    readout_of_sample = torch.arange(R, device=dev)[:, None].expand(R, S)[inside]
     timings["kspace_s"] = time.perf_counter() - t0
 
-    # ---- coil maps -----------------------------------------------------------------------
+    # ---- coil maps and the coil model ------------------------------------------------------
     t1 = time.perf_counter()
-    readout_of_sample = torch.arange(R, device=dev)[:, None].expand(R, S)[inside]
-    state_index = torch.zeros(K, dtype=torch.long, device=dev)
-    mode = opt.coil_mode
-    max_motion_mm = 0.0  # largest displacement of a point at state_radius_mm from the centre
-    if B is not None and R:
-        shift = B[:, :nd, nd].norm(dim=1)
-        eye = torch.eye(nd, dtype=B.dtype, device=B.device)
-        spin = torch.linalg.matrix_norm(B[:, :nd, :nd] - eye, ord=2)  # = 2 sin(angle / 2) if rigid
-        max_motion_mm = float((shift + opt.state_radius_mm * spin).max())
+    map_info: dict[str, Any] = {}
+    normalize = True
+    cal_pose = None
+    W = None if whitening is None else torch.as_tensor(whitening).to(dev, opt.dtype)
     if coil_maps is None:
-        dil = opt.mask_dilation
-        if dil is None:
-            dil = min(4 + int(math.ceil(max_motion_mm / float(dv.min()))), max(im_size) // 4)
-        y_cal, om_cal = y_all[:, valid], omega_nominal
-        if calibration is not None and calibration[0].shape[0]:
-            ck, kk = calibration
-            y_cal = torch.cat([y_cal, ck.to(dev, opt.dtype).permute(1, 0, 2).reshape(C, -1)], dim=1)
-            om_c = to_rad_per_voxel(kk.to(dev, torch.float64).reshape(-1, nd), dv.to(dev)).T
-            om_cal = torch.cat([om_cal, om_c], dim=1)
-        maps_scanner, _ = estimate_coil_maps(y_cal, om_cal.contiguous(), im_size, backend=backend,
-                                             calibration_size=opt.calibration_size, lines=recon_matrix,
-                                             dilate_voxels=dil, dtype=opt.dtype)
+        cal = _calibration_samples(y_all, valid, omega_nominal, B, calibration, dv, scale, opt)
+        keep = None
+        if B is not None and cal.motion is not None and cal.readout is not None:
+            keep, cal_pose = calibration_pose(cal.omega, cal.readout, cal.motion, im_size, lines=lines,
+                                              calibration_size=opt.calibration_size,
+                                              tolerance_mm=opt.state_tolerance_mm, radius_mm=opt.state_radius_mm)
+        fb = None
+        if calibration_fallback is not None:
+            fb = (torch.as_tensor(calibration_fallback[0]).to(dev, opt.dtype) / scale,
+                  torch.as_tensor(calibration_fallback[1]).to(dev, torch.float64))
+        est = None
+        if keep is not None and not bool(keep.all()) and opt.coil_maps_method != "walsh":
+            # ESPIRiT from the readouts near the calibration pose, if they fully sample a region
+            try:
+                est = estimate_coil_maps(cal.y[:, keep], cal.omega[:, keep], im_size, method="espirit",
+                                         calibration_size=opt.calibration_size, lines=lines, backend=backend,
+                                         dtype=opt.dtype)
+                est.info["calibration_readouts"] = "near the calibration pose"
+            except ValueError:
+                est = None  # not fully sampled near that pose: every readout (motion-blurred)
+        if est is None:
+            # Motion-blurred calibration data break ESPIRiT's k-space consistency; Walsh's local
+            # covariance averages over the blur, so ``auto`` uses it there.
+            blurred = keep is not None and not bool(keep.all())
+            method = "walsh" if (blurred and opt.coil_maps_method == "auto") else opt.coil_maps_method
+            est = estimate_coil_maps(cal.y, cal.omega, im_size, method=method,
+                                     calibration_size=opt.calibration_size, lines=lines, backend=backend,
+                                     dtype=opt.dtype, fallback=fb)
+            if blurred:
+                est.info["calibration_readouts"] = "all (motion-blurred)"
+        maps_scanner, support = est.maps, est.mask
+        if W is not None:  # to the receiver's own coil space, unit root-sum-of-squares there
+            maps_scanner = normalize_maps(torch.einsum("ij,j...->i...", torch.linalg.inv(W), maps_scanner),
+                                          support)
         frame = "scanner"
+        map_info = {"method": est.method, **est.info}
     else:
-        maps_scanner = coil_maps.to(dev, opt.dtype)
+        maps_scanner = torch.as_tensor(coil_maps).to(dev, opt.dtype)
         if tuple(maps_scanner.shape) != (C, *im_size):
             raise InputError(f"coil maps have shape {tuple(maps_scanner.shape)}, expected "
                              f"{(C, *im_size)}")
+        support = (maps_scanner.abs() > 0).any(0)
         frame = coil_maps_frame
-    n_states = 1
-    if B is None or frame == "reference" or mode == "static":
+        normalize = False
+        map_info = {"method": "user", "frame": frame}
+    mode = opt.coil_mode
+    if B is not None and mode == "auto":
+        mode = _auto_coil_mode(B, opt)
+    if B is None or frame == "reference":
         maps = maps_scanner[None]
-        mode_used = "static" if B is not None and frame == "scanner" else "no-motion" if B is None else "as-given"
-    elif mode == "dominant":
-        st = motion_states(B, n_states=1, radius_mm=opt.state_radius_mm)
-        maps = resample_maps(maps_scanner, st.motion, dv)
-        mode_used = "dominant"
-    else:  # "states": exactly max_states; "auto": as few as keep readouts within tolerance
-        st = motion_states(B, max_states=opt.max_states, tolerance_mm=opt.state_tolerance_mm,
-                           radius_mm=opt.state_radius_mm, n_states=opt.max_states if mode == "states" else None)
-        maps = resample_maps(maps_scanner, st.motion, dv)
-        state_index = st.index.to(dev)[readout_of_sample]
-        n_states = maps.shape[0]
-        mode_used = "states"
+        state_index = None
+        mode_used = "no-motion" if B is None else "as-given"
+    elif normalize:
+        model = reference_maps(maps_scanner, support, mode=mode, motion=B, calibration_pose=cal_pose,
+                               voxel_size_mm=dv, max_states=opt.max_states, tolerance_mm=opt.state_tolerance_mm,
+                               radius_mm=opt.state_radius_mm)
+        maps, state_index, mode_used = model.maps, model.state, model.mode
+        map_info.update(model.info)
+    else:  # user maps in the scanner frame: resample, keep their scale
+        from .coils.resample import resample_maps
+        from .motion.states import dominant_state
+
+        if mode == "static":
+            maps, state_index = maps_scanner[None], None
+        elif mode == "dominant":
+            maps, state_index = resample_maps(maps_scanner, dominant_state(B)[1][None], dv), None
+        else:
+            st = motion_states(B, max_states=opt.max_states, tolerance_mm=opt.state_tolerance_mm,
+                               radius_mm=opt.state_radius_mm)
+            maps, state_index = resample_maps(maps_scanner, st.motion, dv), st.index
+        mode_used = mode
+    if W is not None and coil_maps is None:  # estimated maps see the data's coil mixing
+        maps = torch.einsum("ij,sj...->si...", W, maps)
+    state = torch.zeros(K, dtype=torch.long, device=dev) if state_index is None \
+        else state_index.to(dev)[readout_of_sample]
+    n_states = maps.shape[0]
     timings["coil_maps_s"] = time.perf_counter() - t1
 
-    # ---- operator, right-hand side, normal operator --------------------------------------
+    # ---- operator, right-hand side, normal operator, lambda ------------------------------
     t2 = time.perf_counter()
-    lam_abs = opt.lam * K
-    cart_idx = _on_grid_indices(omega, im_size) if (B is None and n_states == 1) else None
-    if cart_idx is not None:
-        # Motion-free Cartesian fast path: grid the data (repeats accumulate), plain FFTs.
-        flat = torch.zeros(int(torch.tensor(im_size).prod()), dtype=torch.float64, device=dev)
-        lin = torch.zeros(K, dtype=torch.long, device=dev)
-        for d in range(nd):
-            lin = lin * im_size[d] + cart_idx[d]
-        flat.index_add_(0, lin, torch.ones(K, dtype=torch.float64, device=dev))
-        counts = flat.reshape(im_size)
-        ygrid = torch.zeros(C, flat.numel(), dtype=opt.dtype, device=dev)
-        ygrid.index_add_(1, lin, y)
-        ygrid = ygrid.reshape(C, *im_size)
-        weight = torch.sqrt(counts)
-        op = CartesianSenseOp(maps[0], weight)
-        ygrid = torch.where(counts > 0, ygrid / weight.clamp_min(1).to(opt.dtype), torch.zeros_like(ygrid))
+    k_per_state = torch.bincount(state, minlength=n_states).to(torch.float64)
+    energy = (maps.abs().to(torch.float64) ** 2).sum(1)  # (S, *N)
+    diag = (k_per_state.reshape(-1, *([1] * nd)) * energy).sum(0)
+    on = diag > 0
+    lam_abs = opt.lam * (float(diag[on].mean()) if bool(on.any()) else float(K))
+    gridded = grid_samples(y, omega, im_size) if (B is None and n_states == 1) else None
+    if gridded is not None:  # motion-free Cartesian fast path: masked FFTs
+        ygrid, weight = gridded
+        op: Any = CartesianSenseOp(maps[0], weight)
         rhs = op.adjoint(ygrid)
         normal = op.normal
         backend_used = "cartesian-fft"
     else:
-        op = EncodingOperator(maps, omega, phi if B is not None else None, state=state_index,
+        op = EncodingOperator(maps, omega, phi if B is not None else None, state=state,
                               backend=backend, toeplitz=opt.toeplitz, dtype=opt.dtype)
         rhs = op.adjoint(y)
         if opt.toeplitz:
@@ -373,6 +431,11 @@ def reconstruct_samples(
     if dev.type == "cuda":  # pragma: no cover
         torch.cuda.synchronize()
     timings["cg_s"] = time.perf_counter() - t3
+    image = (res.x.to(torch.complex128) * scale).to(opt.dtype)
+    if not bool(torch.isfinite(torch.view_as_real(image)).all()):
+        raise InputError("reconstruct: the image has non-finite voxels")
+    if not bool((image != 0).any()):
+        raise InputError("reconstruct: the image is all zero")
     timings["total_s"] = time.perf_counter() - t0
     stats = {
         "iterations": res.iterations,
@@ -381,9 +444,11 @@ def reconstruct_samples(
         "kept_samples": K,
         "backend": backend_used,
         "coil_mode": mode_used,
-        "motion_states": int(maps.shape[0]),
+        "coil_maps": map_info,
+        "motion_states": int(n_states),
         "lambda_abs": lam_abs,
+        "data_scale": scale,
         "device": str(dev),
         "timings_s": timings,
     }
-    return ReconResult(image=res.x, coil_maps=maps, stats=stats)
+    return ReconResult(image=image, coil_maps=maps, stats=stats)

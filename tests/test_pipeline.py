@@ -19,7 +19,7 @@ from mocorecon.io.rawdata import RawData
 from mocorecon.io.tracking import write_tracking_csv
 from mocorecon.metrics import nrmse
 from mocorecon.pipeline.config import config_from_dict
-from mocorecon.pipeline.simulate import simulate
+from mocorecon.sim.simulate import simulate
 
 
 @pytest.fixture(scope="module")
@@ -75,8 +75,9 @@ def test_siemens_sign_auto_conjugates_and_wrong_sign_mirrors(sim, tmp_path: Path
     # turns every rotation into its mirror image and the correction fails
     good = reconstruct(config_from_dict({"kspace": str(tmp_path / "siemens.h5"), **base}))
     bad = reconstruct(config_from_dict({"kspace": str(tmp_path / "siemens.h5"), "kspace_sign": "ismrmrd", **base}))
-    assert nrmse(good.image, ref.image) < 0.1
-    assert nrmse(_mirror(bad.image.abs().numpy()), ref.image) > 2 * nrmse(good.image, ref.image)
+    obj = ref.image.abs() > 0.01 * ref.image.abs().max()  # the object (background ringing aside)
+    assert nrmse(good.image, ref.image, obj) < 0.1
+    assert nrmse(_mirror(bad.image.abs().numpy()), ref.image, obj) > 2 * nrmse(good.image, ref.image, obj)
 
 
 def test_xpace_log_and_reference_time(tmp_path: Path) -> None:
@@ -179,7 +180,7 @@ def test_2d_multislice_stack_inplane_correction_and_affine(tmp_path: Path) -> No
     base = {"iterations": 20, "lambda": 1e-4}
     ref = reconstruct(config_from_dict({"kspace": str(tmp_path / "ms_static.h5"), **base}))
     cor = reconstruct(config_from_dict({"kspace": str(tmp_path / "ms.h5"), "tracking": str(tmp_path / "ms.csv"),
-                                        "out_of_range": "clamp", **base}))
+                                        "cross_calibration": "identity", "out_of_range": "clamp", **base}))
     unc = reconstruct(config_from_dict({"kspace": str(tmp_path / "ms.h5"), **base}))
     assert ref.image.shape == (st["N"], st["N"], 3)
     for z in range(3):

@@ -10,9 +10,9 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from mocorecon import phantom as ph
-from mocorecon.coils import motion_states, resample_maps, walsh_maps
+from mocorecon.coils import estimate_coil_maps, motion_states, resample_maps, walsh_maps
 from mocorecon.kspace import cartesian_kspace
-from mocorecon.reconstruction import ReconOptions, estimate_coil_maps, reconstruct_samples
+from mocorecon.reconstruction import ReconOptions, reconstruct_samples
 
 
 def nrmse(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor | None = None) -> float:
@@ -145,8 +145,9 @@ def test_walsh_recovers_smooth_known_maps() -> None:
     k = cartesian_kspace(N, N // 2, torch.arange(N), None, N // 2, 0, (fov, fov, 5.0))[..., :2]
     y = ph.kspace_with_coils(k, objs, coils).reshape(6, -1) / dv**2
     omega = (k.reshape(-1, 2) * dv).T
-    maps, mask = estimate_coil_maps(y.to(torch.complex64), omega, (N, N), backend="finufft",
-                                    calibration_size=24)
+    est = estimate_coil_maps(y.to(torch.complex64), omega, (N, N), backend="finufft", method="walsh",
+                             calibration_size=24)
+    maps, mask = est.maps, est.mask
     obj = ph.rasterize(objs, (N, N), (dv, dv)) > 0.1
     assert bool(mask[obj].all())  # generous: covers the object
     norm = (maps.abs() ** 2).sum(0)

@@ -1,4 +1,4 @@
-"""Tests of ``mocorecon.pipeline.simulate``: files, formats, and the ground truth checked
+"""Tests of ``mocorecon.sim.simulate``: files, formats, and the ground truth checked
 against independent computations (numpy FFT, scipy rotations and SLERP, nibabel affines)."""
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from mocorecon.io.ismrmrd import read_ismrmrd
 from mocorecon.io.nifti import read_nifti
 from mocorecon.io.tracking import read_cross_calibration, read_tracking
 from mocorecon.phantom import rasterize
-from mocorecon.pipeline.simulate import (
+from mocorecon.sim.simulate import (
     MOTION_PROFILES,
     SimulationResult,
     patient_motion_profile,

@@ -3,13 +3,21 @@
 Commands: ``recon``, ``batch``, ``simulate``, ``demo``, ``info``. Errors print one line
 naming the file, key or line and the cause; exit 2 for usage/config problems, 1 for data
 problems; ``--debug`` shows the traceback.
+
+SIGINT and SIGTERM stop a command cleanly (:mod:`mocorecon.signals`): temporary files are
+removed, no output is replaced, and the exit status is 130 or 143. ``batch --jobs N`` runs its
+jobs in worker processes that it stops on an interrupt (and that stop themselves when the
+parent disappears), then prints the table of what finished.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
+import signal
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -18,6 +26,7 @@ from typing import Any
 
 from .. import __version__
 from ..errors import ConfigError, MocoreconError
+from ..signals import Interrupted, exit_code_for, ignored_signals, signals_as_exceptions
 
 log = logging.getLogger("mocorecon")
 
@@ -78,7 +87,8 @@ def _recon_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--kspace", help="ISMRMRD HDF5 file")
     p.add_argument("--tracking", help="motion log")
     p.add_argument("--tracking-format", choices=["auto", "csv", "xpace", "matrices"])
-    p.add_argument("--cross-calibration", help="4x4 patient_from_device text matrix")
+    p.add_argument("--cross-calibration", help="4x4 patient_from_device text matrix, or 'identity' (required "
+                   "for csv and matrices logs)")
     p.add_argument("--clock-offset", type=float, help="log time + offset = scanner time (s)")
     p.add_argument("--reference-time", type=float, help="scanner time (s) of the reference pose")
     p.add_argument("--tick", type=float, help="time-stamp tick (s), default 0.0025")
@@ -144,32 +154,32 @@ def _cmd_recon(args: argparse.Namespace, progress: Progress) -> int:
 
 
 # ----------------------------------------------------------------------------------- batch
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {value}")
+    return value
+
+
 def _batch_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("batch", help="run many jobs from a batch YAML",
-                       description="Run the jobs of a batch file (shared 'defaults', a list of 'jobs').")
+                       description="Run the jobs of a batch file (shared 'defaults', a list of 'jobs'). Every job "
+                                   "is validated, and duplicate outputs refused, before the first one runs.")
     p.add_argument("jobs_file", type=Path, metavar="JOBS.yaml")
-    p.add_argument("--jobs", type=int, default=1, help="jobs run in parallel (processes)")
-    p.add_argument("--resume", action="store_true", help="skip jobs whose outputs are newer than their inputs")
+    p.add_argument("--jobs", type=_positive_int, default=1, help="jobs run in parallel (processes, >= 1)")
+    p.add_argument("--resume", action="store_true",
+                   help="skip jobs whose outputs were made from the same parameters, inputs and version")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key in every job")
     _add_common(p)
     return p
 
 
-def _up_to_date(cfg: Any, batch_file: Path) -> bool:
-    """Output and sidecar exist and are newer than every input and the batch file."""
-    from ..io.nifti import sidecar_path
-
-    out = Path(cfg.output)
-    if not out.exists() or not sidecar_path(out).exists():
-        return False
-    inputs = [cfg.kspace, cfg.tracking, cfg.coil_maps, batch_file,
-              cfg.cross_calibration if isinstance(cfg.cross_calibration, Path) else None]
-    newest = max((Path(p).stat().st_mtime for p in inputs if p is not None and Path(p).exists()), default=0.0)
-    return min(out.stat().st_mtime, sidecar_path(out).stat().st_mtime) > newest
-
-
 def _run_job(cfg: Any, progress: Callable[..., None] | None = None, debug: bool = False) -> tuple[str, str]:
-    """Run one job; returns (status, detail). Never raises: a batch reports every failure."""
+    """Run one job; returns (status, detail). Never raises an error (a batch reports every
+    failure); an interrupt (:class:`KeyboardInterrupt`) propagates."""
     from ..pipeline.run import reconstruct
 
     try:
@@ -183,20 +193,170 @@ def _run_job(cfg: Any, progress: Callable[..., None] | None = None, debug: bool 
         return "failed", f"{type(exc).__name__}: {exc}"
 
 
+def _watch_parent(parent_pid: int) -> None:
+    """Stop this worker (SIGTERM to itself, so it cleans up) when its parent is gone."""
+    try:  # Linux: the kernel sends SIGTERM when the parent dies
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent_pid:
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+            time.sleep(0.5)
+
+    threading.Thread(target=watch, name="mocorecon-parent-watch", daemon=True).start()
+    if os.getppid() != parent_pid:  # died before the watch started
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _worker(conn: Any, parent_pid: int) -> None:
+    """A batch worker process: runs the jobs its parent sends, one at a time, until ``None``.
+
+    SIGINT is ignored (a terminal's Ctrl-C reaches the whole process group; the parent decides);
+    SIGTERM from the parent raises :class:`Interrupted`, which removes the job's temporaries.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    with signals_as_exceptions():
+        _watch_parent(parent_pid)
+        try:
+            while True:
+                msg = conn.recv()
+                if msg is None:
+                    return
+                name, cfg = msg
+                conn.send((name, *_run_job(cfg)))
+        except (KeyboardInterrupt, EOFError, BrokenPipeError):
+            return
+        finally:
+            conn.close()
+
+
+class _Pool:
+    """At most ``n`` spawned worker processes that take jobs one at a time (see :func:`_worker`)."""
+
+    def __init__(self, n: int) -> None:
+        import multiprocessing
+
+        self.n = n
+        # spawn, not fork: a forked child of a process with OpenMP/torch threads can hang
+        self.ctx = multiprocessing.get_context("spawn")
+        self.idle: list[tuple[Any, Any]] = []
+        self.busy: dict[Any, tuple[Any, str]] = {}  # conn -> (process, job name)
+
+    def _start(self) -> tuple[Any, Any]:
+        parent_end, child_end = self.ctx.Pipe()
+        proc = self.ctx.Process(target=_worker, args=(child_end, os.getpid()), daemon=True,
+                                name="mocorecon-batch-worker")
+        proc.start()
+        child_end.close()
+        return proc, parent_end
+
+    def submit(self, name: str, cfg: Any) -> None:
+        proc, conn = self.idle.pop() if self.idle else self._start()
+        conn.send((name, cfg))
+        self.busy[conn] = (proc, name)
+
+    def can_take(self) -> bool:
+        return len(self.busy) < self.n
+
+    def wait(self, timeout: float = 0.5) -> list[tuple[str, str, str]]:
+        """Finished jobs as (name, status, detail); a dead worker fails its job."""
+        from multiprocessing.connection import wait
+
+        done: list[tuple[str, str, str]] = []
+        sentinels = {proc.sentinel: conn for conn, (proc, _) in self.busy.items()}
+        for ready in wait([*self.busy, *sentinels], timeout=timeout):
+            conn = sentinels.get(ready, ready)
+            if conn not in self.busy:
+                continue
+            proc, name = self.busy[conn]
+            try:
+                got = conn.recv() if conn.poll() else None
+            except (EOFError, OSError):
+                got = None
+            del self.busy[conn]
+            if got is not None:
+                done.append(got)
+                self.idle.append((proc, conn))
+            else:
+                proc.join(timeout=5)
+                done.append((name, "failed", f"worker died (exit code {proc.exitcode}; out of memory?)"))
+                conn.close()
+        return done
+
+    def running(self) -> list[str]:
+        return [name for _, name in self.busy.values()]
+
+    def stop(self) -> None:
+        """Stop every worker: idle ones are told to exit, busy ones get SIGTERM (they remove
+        their temporaries), then SIGKILL after 10 s."""
+        for _proc, conn in self.idle:
+            try:
+                conn.send(None)
+            except OSError:
+                pass
+        procs = [proc for proc, _ in self.idle] + [proc for proc, _ in self.busy.values()]
+        for proc, _ in self.busy.values():
+            proc.terminate()
+        deadline = time.monotonic() + 10.0
+        for proc in procs:
+            proc.join(timeout=max(0.1, deadline - time.monotonic()))
+            if proc.is_alive():
+                proc.kill()
+                proc.join(timeout=5)
+        for conn in [c for _, c in self.idle] + list(self.busy):
+            conn.close()
+        self.idle.clear()
+        self.busy.clear()
+
+
+def _validate_batch(jobs: list[Any]) -> dict[str, tuple[str, str]]:
+    """Every job valid, no two writing the same file, outputs checked: a :class:`ConfigError`
+    (exit 2) before the first job; an output folder that cannot be written fails its job only."""
+    from ..errors import InputError
+    from ..io.outputs import check_batch_outputs, plan_outputs
+
+    bad = [job for job in jobs if job.config is None]
+    if bad:
+        more = f" (and {len(bad) - 1} more invalid job{'s' if len(bad) > 2 else ''})" if len(bad) > 1 else ""
+        raise ConfigError(f"{bad[0].error}{more}; no job was run")
+    check_batch_outputs([(job.name, job.config) for job in jobs])
+    failed: dict[str, tuple[str, str]] = {}
+    for job in jobs:
+        try:
+            plan_outputs(job.config, with_fingerprint=False)
+        except ConfigError as exc:
+            raise ConfigError(f"job '{job.name}': {exc}; no job was run") from None
+        except InputError as exc:
+            failed[job.name] = ("failed", str(exc))
+    return failed
+
+
 def _cmd_batch(args: argparse.Namespace, progress: Progress) -> int:
+    from ..io.outputs import remove_temporaries, up_to_date
     from ..pipeline.config import load_batch, parse_override
 
     ov = dict(parse_override(s) for s in args.set)
     jobs = load_batch(args.jobs_file, ov)
-    results: dict[str, tuple[str, str]] = {}
+    results = _validate_batch(jobs)
+    by_name = {job.name: job for job in jobs}
     todo = []
     for job in jobs:
-        if job.config is None:
-            results[job.name] = ("failed", job.error or "invalid job")
-        elif args.resume and _up_to_date(job.config, args.jobs_file):
-            results[job.name] = ("skipped", f"{job.config.output} is up to date")
-        else:
-            todo.append(job)
+        if job.name in results:
+            continue
+        if args.resume:
+            ok, why = up_to_date(job.config)
+            if ok:
+                results[job.name] = ("skipped", why)
+                continue
+            log.info("%s: running (%s)", job.name, why)
+        todo.append(job)
     n = len(jobs)
 
     def bar() -> None:
@@ -205,32 +365,71 @@ def _cmd_batch(args: argparse.Namespace, progress: Progress) -> int:
         progress.line(f"batch [{'#' * fill}{'.' * (20 - fill)}] {done}/{n} jobs", final=done == n)
 
     bar()
-    if args.jobs > 1 and len(todo) > 1:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        # spawn, not fork: a forked child of a process with OpenMP/torch threads can hang
-        with ProcessPoolExecutor(max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {job.name: pool.submit(_run_job, job.config) for job in todo}
-            for name, fut in futures.items():
-                try:
-                    results[name] = fut.result()
-                except Exception as exc:  # noqa: BLE001 - a worker died (out of memory, crash)
-                    results[name] = ("failed", f"worker died: {type(exc).__name__}: {exc}")
+    interrupted: BaseException | None = None
+    queue = list(todo)
+    running: list[str] = []
+    pool = _Pool(args.jobs) if args.jobs > 1 and len(todo) > 1 else None
+    try:
+        if pool is not None:
+            while queue or pool.busy:
+                while queue and pool.can_take():
+                    job = queue.pop(0)
+                    pool.submit(job.name, job.config)
+                for name, status, detail in pool.wait():
+                    results[name] = (status, detail)
+                    bar()
+        else:
+            while queue:
+                job = queue.pop(0)
+                running = [job.name]
+                label = f"[{job.name}]"
+                results[job.name] = _run_job(
+                    job.config, lambda s, it, tot, rel, label=label: progress.cg(f"{label} {s}", it, tot, rel),
+                    args.debug)
+                running = []
                 bar()
-    else:
-        for job in todo:
-            label = f"[{job.name}]"
-            results[job.name] = _run_job(
-                job.config, lambda s, it, tot, rel, label=label: progress.cg(f"{label} {s}", it, tot, rel), args.debug)
-            bar()
+    except KeyboardInterrupt as exc:  # SIGINT or SIGTERM (Interrupted): stop, clean up, report
+        interrupted = exc
+    except BaseException:
+        if pool is not None:
+            pool.stop()
+        raise
+    with ignored_signals():  # a second Ctrl-C must not cut the cleanup or the report short
+        if interrupted is not None:
+            if pool is not None:
+                running = pool.running()
+                pool.stop()
+            what = interrupted.args[0] if isinstance(interrupted, Interrupted) else "SIGINT"
+            for name in running:
+                remove_temporaries(by_name[name].config)
+                results[name] = ("interrupted", f"stopped by {what}")
+            for job in queue:
+                results[job.name] = ("cancelled", "not started")
+        elif pool is not None:
+            pool.stop()
+        return _batch_report(jobs, results, progress, interrupted)
+
+
+def _batch_report(jobs: list[Any], results: dict[str, tuple[str, str]], progress: Progress,
+                  interrupted: BaseException | None) -> int:
+    """Print the table of every job's outcome; returns the exit status."""
+    if progress.tty:
+        progress.stream.write("\n")
+    n = len(jobs)
     width = max(len(job.name) for job in jobs)
-    print(f"{'job':<{width}}  status   detail")
+    print(f"{'job':<{width}}  {'status':<11}  detail")
     for job in jobs:
-        status, detail = results[job.name]
-        print(f"{job.name:<{width}}  {status:<7}  {detail}")
-    failed = [job.name for job in jobs if results[job.name][0] == "failed"]
-    print(f"{n - len(failed)} of {n} jobs ok" + (f", {len(failed)} failed: " + ", ".join(failed) if failed else ""))
+        status, detail = results.get(job.name, ("cancelled", "not started"))
+        print(f"{job.name:<{width}}  {status:<11}  {detail}")
+    failed = [job.name for job in jobs if results.get(job.name, ("",))[0] == "failed"]
+    ok = sum(1 for job in jobs if results.get(job.name, ("",))[0] in ("ok", "skipped"))
+    summary = f"{ok} of {n} jobs ok" + (f", {len(failed)} failed: " + ", ".join(failed) if failed else "")
+    if interrupted is not None:
+        stopped = sum(1 for job in jobs if results.get(job.name, ("cancelled",))[0] in ("interrupted", "cancelled"))
+        print(summary + f"; interrupted, {stopped} not finished")
+        sys.stdout.flush()
+        return exit_code_for(interrupted)
+    print(summary)
     return 1 if failed else 0
 
 
@@ -302,6 +501,8 @@ def _cmd_info(args: argparse.Namespace, progress: Progress) -> int:
     path = args.file
     if not path.exists():
         raise InputError(f"{path}: file not found")
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; info takes an ISMRMRD file or a tracking log")
     with open(path, "rb") as f:
         magic = f.read(8)
     if magic == b"\x89HDF\r\n\x1a\n":
@@ -360,6 +561,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except SystemExit as exc:  # --help / --version
         return int(exc.code or 0)
+    except KeyboardInterrupt as exc:
+        return exit_code_for(exc)
     if args.command is None:
         _get_parser().print_help(sys.stderr)
         return 2
@@ -369,15 +572,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.captureWarnings(True)
     progress = Progress(quiet=args.quiet)
     try:
-        return _COMMANDS[args.command][1](args, progress)
+        with signals_as_exceptions():
+            return _COMMANDS[args.command][1](args, progress)
     except MocoreconError as exc:
         if debug:
             traceback.print_exc()
         print(f"mocorecon: error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print("mocorecon: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        what = f" by {exc.args[0]}" if isinstance(exc, Interrupted) else ""
+        print(f"mocorecon: interrupted{what}", file=sys.stderr)
+        return exit_code_for(exc)
     except Exception as exc:  # noqa: BLE001 - one line unless --debug
         if debug:
             traceback.print_exc()

@@ -5,6 +5,15 @@ byte-identical. The temporary file lives in the target's folder (so ``os.replace
 rename on the same file system) and keeps the target's extension(s), so that libraries that pick
 the format from the name (nibabel: ``.nii.gz`` means gzip, matplotlib: ``.png``) do the right thing.
 
+:class:`AtomicGroup` does the same for several files that belong together (an image, its plot,
+its sidecar): every file is staged first, then all are renamed in staging order (the sidecar
+last), with ``SIGINT``/``SIGTERM`` held back during the renames; if a rename fails, the files
+already replaced are put back. So either every output is replaced or none is.
+
+An output path that is a symbolic link is written *through* the link: the link's target is
+replaced and the link stays (callers that must not write to some files check the resolved
+path first, as :mod:`mocorecon.io.outputs` does).
+
 JSON helpers convert numpy scalars and arrays, torch tensors, paths and dataclasses into plain
 JSON. Non-finite floats (NaN, +-inf) become ``null`` so the files are strict JSON; complex numbers
 become ``[real, imag]``.
@@ -26,8 +35,10 @@ from pathlib import Path
 from typing import Any
 
 from mocorecon.errors import InputError
+from mocorecon.signals import held_signals
 
-__all__ = ["atomic_output", "json_dumps", "to_jsonable", "write_json_atomic", "write_text_atomic"]
+__all__ = ["AtomicGroup", "atomic_output", "json_dumps", "to_jsonable", "write_json_atomic", "write_text_atomic",
+           "temporary_name_pattern", "write_target"]
 
 #: Suffixes that are a compression layer on top of the real extension (``.nii.gz``).
 _COMPRESSION_SUFFIXES = frozenset({".gz", ".bz2", ".xz", ".zst", ".lzma"})
@@ -65,6 +76,165 @@ def _fsync_path(path: Path, *, directory: bool = False) -> None:
         os.close(fd)
 
 
+def write_target(path: str | os.PathLike[str]) -> Path:
+    """The file an output path really writes: a symbolic link's (final) target, else the path."""
+    p = Path(os.fspath(path))
+    return Path(os.path.realpath(p)) if p.is_symlink() else p
+
+
+def temporary_name_pattern(target: str | os.PathLike[str]) -> str:
+    """Glob pattern (in the target's folder) of the temporary files staged for ``target``."""
+    base, ext = _split_extension(Path(os.fspath(target)).name)
+    return f".{base}.*.tmp{ext}"
+
+
+def _prepare_folder(target: Path) -> Path:
+    folder = target.parent
+    if target.name in ("", ".", ".."):
+        raise InputError(f"output path {target} does not name a file")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create output folder {folder}: {exc.strerror or exc}") from exc
+    if not folder.is_dir():
+        raise InputError(f"output folder {folder} is not a folder")
+    return folder
+
+
+def _new_temporary(target: Path, kind: str = "tmp") -> Path:
+    """Create (exclusively, empty) a hidden ``.<base>.<random>.<kind><ext>`` next to ``target``."""
+    folder = target.parent
+    base, ext = _split_extension(target.name)
+    for _ in range(16):
+        candidate = folder / f".{base}.{secrets.token_hex(6)}.{kind}{ext}"
+        try:
+            fd = os.open(candidate, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise InputError(
+                f"cannot write to output folder {folder}: {exc.strerror or exc}"
+            ) from exc
+        os.close(fd)
+        return candidate
+    raise InputError(f"cannot create a temporary file in output folder {folder}")  # pragma: no cover
+
+
+def _unlink_quietly(path: Path | None) -> None:
+    if path is None:
+        return
+    try:
+        path.unlink()
+    except OSError:
+        pass
+
+
+class AtomicGroup:
+    """Replace several files together: all of them, or none.
+
+    Use as a context manager::
+
+        with AtomicGroup() as group:
+            tmp = group.stage("out.nii.gz")      # write the image to tmp
+            side = group.stage("out.json")       # write the sidecar to side
+            group.commit()                       # rename both, in staging order
+
+    Leaving the block without :meth:`commit` (an exception, ``KeyboardInterrupt``, a signal
+    turned into an exception) removes every temporary file and replaces nothing.
+
+    Notes
+    -----
+    :meth:`commit` first checks that no target is a folder, then renames the staged files in
+    the order they were staged, with SIGINT/SIGTERM held back. Before replacing an existing
+    file it keeps a hard link to it, so that a failed rename can put back the files already
+    replaced (on file systems without hard links the old file cannot be restored in that rare
+    case). Each rename is atomic, so against SIGKILL or power loss every file is either old or
+    new; staging the sidecar last makes a new sidecar imply a complete new image.
+    """
+
+    def __init__(self) -> None:
+        self._items: list[tuple[Path, Path]] = []  # (temporary, target)
+        self.committed = False
+
+    def __enter__(self) -> AtomicGroup:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.discard()
+
+    @property
+    def targets(self) -> list[Path]:
+        """The files the group replaces (symbolic links resolved), in staging order."""
+        return [t for _, t in self._items]
+
+    def stage(self, path: str | os.PathLike[str]) -> Path:
+        """A new empty temporary file in ``path``'s folder (created if missing), for ``path``.
+
+        A symbolic link is written through: the temporary goes next to its target and the
+        target is replaced on :meth:`commit`.
+        """
+        if self.committed:
+            raise RuntimeError("AtomicGroup already committed")
+        target = write_target(path)
+        _prepare_folder(target)
+        if any(t == target for _, t in self._items):
+            raise InputError(f"output file {target} is staged twice")
+        tmp = _new_temporary(target)
+        self._items.append((tmp, target))
+        return tmp
+
+    def discard(self) -> None:
+        """Remove every temporary file not yet renamed (idempotent)."""
+        for tmp, _ in self._items:
+            if tmp.exists():
+                _unlink_quietly(tmp)
+
+    def commit(self) -> list[Path]:
+        """Rename every staged file onto its target, in staging order; returns the targets."""
+        for _, target in self._items:
+            if target.is_dir():
+                raise InputError(f"cannot write output file {target}: it is a folder")
+        for tmp, _ in self._items:
+            _fsync_path(tmp)
+        done: list[tuple[Path, Path | None]] = []
+        with held_signals():
+            try:
+                for tmp, target in self._items:
+                    backup = None
+                    if target.exists():
+                        backup = target.parent / f".{target.name}.{secrets.token_hex(6)}.bak"
+                        try:
+                            os.link(target, backup)
+                        except OSError:
+                            backup = None
+                    try:
+                        os.replace(tmp, target)
+                    except OSError as exc:
+                        _unlink_quietly(backup)
+                        raise InputError(f"cannot write output file {target}: {exc.strerror or exc}; "
+                                         "no output was replaced") from exc
+                    done.append((target, backup))
+            except BaseException:
+                for target, backup in reversed(done):  # put the old files back
+                    try:
+                        if backup is not None:
+                            os.replace(backup, target)
+                        else:
+                            target.unlink()
+                    except OSError:  # pragma: no cover - nothing better to do while failing
+                        pass
+                raise
+            finally:
+                for _, backup in done:
+                    if backup is not None and backup.exists():
+                        _unlink_quietly(backup)
+                self.discard()
+            self.committed = True
+            for folder in {t.parent for t in self.targets}:
+                _fsync_path(folder, directory=True)
+        return self.targets
+
+
 @contextmanager
 def atomic_output(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; rename it onto ``path`` if the block succeeds.
@@ -92,36 +262,12 @@ def atomic_output(path: str | os.PathLike[str]) -> Iterator[Path]:
     On any exception inside the block (``KeyboardInterrupt`` included) the temporary file is
     removed and the exception propagates; an existing file at ``path`` is left untouched.
     On success the data are flushed to disk (best effort) and ``os.replace`` renames the file
-    onto ``path`` atomically.
+    onto ``path`` atomically. A symbolic link at ``path`` is written through (its target is
+    replaced).
     """
-    target = Path(os.fspath(path))
-    folder = target.parent
-    if target.name in ("", ".", ".."):
-        raise InputError(f"output path {target} does not name a file")
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"cannot create output folder {folder}: {exc.strerror or exc}") from exc
-    if not folder.is_dir():
-        raise InputError(f"output folder {folder} is not a folder")
-
-    base, ext = _split_extension(target.name)
-    tmp: Path | None = None
-    for _ in range(16):
-        candidate = folder / f".{base}.{secrets.token_hex(6)}.tmp{ext}"
-        try:
-            fd = os.open(candidate, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        except FileExistsError:
-            continue
-        except OSError as exc:
-            raise InputError(
-                f"cannot write to output folder {folder}: {exc.strerror or exc}"
-            ) from exc
-        os.close(fd)
-        tmp = candidate
-        break
-    if tmp is None:  # pragma: no cover - 16 collisions of 48 random bits
-        raise InputError(f"cannot create a temporary file in output folder {folder}")
+    target = write_target(path)
+    folder = _prepare_folder(target)
+    tmp = _new_temporary(target)
 
     try:
         yield tmp

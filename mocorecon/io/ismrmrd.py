@@ -207,6 +207,13 @@ def _parse_header(src: str, xml_text: str) -> _Header:
     enc = encodings[0]
     enc_matrix, enc_fov = _space(src, enc, "encodedSpace")
     rec_matrix, rec_fov = _space(src, enc, "reconSpace")
+    for i, ax in enumerate("xyz"):  # the image cannot extend beyond what the encoding resolves
+        if rec_fov[i] > enc_fov[i] * (1 + 1e-3):
+            raise InputError(
+                f"{src}: header: encoding[0].reconSpace.fieldOfView_mm.{ax} {rec_fov[i]:g} is larger than "
+                f"encodedSpace.fieldOfView_mm.{ax} {enc_fov[i]:g} (the reconstructed FOV must lie within the "
+                "encoded one)"
+            )
 
     limits: dict[str, tuple[int | None, int | None, int | None]] = {}
     lim_root = _child(enc, "encodingLimits")
@@ -228,7 +235,17 @@ def _parse_header(src: str, xml_text: str) -> _Header:
                     f"{src}: header: encoding[0].encodingLimits.{name}.{part} {text!r} "
                     "is not an integer"
                 ) from None
-        limits[name] = (vals[0], vals[1], vals[2])
+        lo, hi, centre = vals
+        field_ = f"encoding[0].encodingLimits.{name}"
+        if lo is not None and hi is not None and hi < lo:
+            raise InputError(f"{src}: header: {field_}.maximum {hi} is below its minimum {lo}")
+        if centre is not None and name.startswith("kspace_encoding_step") and (
+                (lo is not None and centre < lo) or (hi is not None and centre > hi)):
+            raise InputError(
+                f"{src}: header: {field_}.center {centre} is outside [minimum {lo}, maximum {hi}] "
+                "(the k-space centre must be one of the encoded lines)"
+            )
+        limits[name] = (lo, hi, centre)
 
     notes: list[str] = []
     trajectory = _text(enc, "trajectory")
@@ -431,6 +448,53 @@ def _times(src: str, stamps: np.ndarray, tick_s: float, notes: list[str]) -> np.
     return t
 
 
+#: Imaging readouts with encode indices outside the header's limits: above this fraction the
+#: file is refused, below it they are dropped with a warning.
+MAX_OUTSIDE_LIMITS_FRACTION = 0.01
+
+
+def _drop_outside_limits(src: str, header: _Header, heads: np.ndarray, img: np.ndarray,
+                         notes: list[str], counts: dict[str, int]) -> np.ndarray:
+    """Imaging rows whose ``kspace_encode_step_1``/``_2`` lie outside ``encodingLimits``: an
+    error when they are more than 1% of the imaging readouts, else dropped with a note that
+    names the first acquisition, the field and the count. Returns the new imaging mask."""
+    rows = np.flatnonzero(img)
+    if rows.size == 0:
+        return img
+    outside = np.zeros(rows.size, dtype=bool)
+    first: tuple[int, str, int, int | None, int | None] | None = None
+    for idx_name, lim_name in (("kspace_encode_step_1", "kspace_encoding_step_1"),
+                               ("kspace_encode_step_2", "kspace_encoding_step_2")):
+        lo, hi, _ = header.limits.get(lim_name, (None, None, None))
+        if lo is None and hi is None:
+            continue
+        v = heads["idx"][idx_name][rows].astype(np.int64)
+        bad = np.zeros(rows.size, dtype=bool)
+        if lo is not None:
+            bad |= v < lo
+        if hi is not None:
+            bad |= v > hi
+        if bad.any():
+            j = int(np.flatnonzero(bad)[0])
+            if first is None or rows[j] < first[0]:
+                first = (int(rows[j]), idx_name, int(v[j]), lo, hi)
+        outside |= bad
+    n = int(outside.sum())
+    if n == 0 or first is None:
+        return img
+    acq, idx_name, value, lo, hi = first
+    what = (f"acquisition {acq}: idx.{idx_name} {value} is outside encoding[0].encodingLimits "
+            f"[{lo}, {hi}]; {n} of {rows.size} imaging readouts are outside the limits")
+    if n > MAX_OUTSIDE_LIMITS_FRACTION * rows.size:
+        raise InputError(f"{src}: {what} (more than {MAX_OUTSIDE_LIMITS_FRACTION:.0%}: the header or the "
+                         "indices are wrong)")
+    notes.append(f"{src}: {what}; dropped them")
+    counts["outside_limits"] = n
+    img = img.copy()
+    img[rows[outside]] = False
+    return img
+
+
 def _scan(src: str, f: h5py.File, dataset: str, tick_s: float) -> tuple[_Scan, h5py.Dataset]:
     if dataset not in f or not isinstance(f[dataset], h5py.Group):
         top = ", ".join(sorted(f.keys())) or "nothing"
@@ -477,6 +541,7 @@ def _scan(src: str, f: h5py.File, dataset: str, tick_s: float) -> tuple[_Scan, h
         counts["other_encoding"] = int(other_enc.sum())
     cal = rest & cal_only & ~other_enc
     img = rest & ~cal_only & ~other_enc
+    img = _drop_outside_limits(src, header, heads, img, notes, counts)
     counts["imaging"] = int(img.sum())
     counts["calibration"] = int(cal.sum())
     counts["noise"] = int(noise.sum())
@@ -805,6 +870,9 @@ def read_ismrmrd(
     crow = np.flatnonzero(scan.cal)
     ch = scan.heads[crow]
     sample_time = float(h["sample_time_us"][0]) if "sample_time_us" in h.dtype.names else 0.0
+    nrow = np.flatnonzero(scan.noise)
+    noise_time = float(scan.heads[nrow]["sample_time_us"][0]) if (
+        nrow.size and "sample_time_us" in h.dtype.names) else 0.0
 
     for msg in notes:
         warnings.warn(msg, UserWarning, stacklevel=2)
@@ -838,6 +906,7 @@ def read_ismrmrd(
         calib_e1=_idx(ch, "kspace_encode_step_1") if calib is not None else None,
         calib_e2=_idx(ch, "kspace_encode_step_2") if calib is not None else None,
         calib_slice=_idx(ch, "slice") if calib is not None else None,
+        calib_time_s=scan.time_all_s[crow] if calib is not None else None,
         noise=noise,
         traj=arrays["traj"],
         e1_limits=_limit_pair(header, "kspace_encoding_step_1", e1),
@@ -854,6 +923,7 @@ def read_ismrmrd(
         warnings=list(notes),
         has_timestamps=scan.has_timestamps,
         sample_time_us=sample_time,
+        noise_sample_time_us=noise_time,
     )
 
 
@@ -1073,6 +1143,8 @@ def write_ismrmrd(
         head["number_of_samples"][i] = blk.shape[1]
         head["flags"][i] = _bit("ACQ_IS_NOISE_MEASUREMENT")
         head["acquisition_time_stamp"][i] = first_stamp
+        if raw.noise_sample_time_us > 0:
+            head["sample_time_us"][i] = raw.noise_sample_time_us
         b = np.ascontiguousarray(np.conj(blk) if conj else blk, dtype=np.complex64)
         data_obj[i] = b.view(np.float32).reshape(-1)
         traj_obj[i] = empty
@@ -1089,7 +1161,8 @@ def write_ismrmrd(
             ref[j] = hits[0] if hits.size else 0
         head["number_of_samples"][cs] = ns
         head["flags"][cs] = _bit("ACQ_IS_PARALLEL_CALIBRATION")
-        head["acquisition_time_stamp"][cs] = first_stamp
+        head["acquisition_time_stamp"][cs] = first_stamp if raw.calib_time_s is None else np.round(
+            raw.calib_time_s / raw.tick_s).astype(np.uint32)
         head["center_sample"][cs] = raw.center_sample[ref]
         head["idx"]["kspace_encode_step_1"][cs] = raw.calib_e1
         head["idx"]["kspace_encode_step_2"][cs] = raw.calib_e2

@@ -30,14 +30,16 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from mocorecon.errors import InputError
-from mocorecon.io.atomic import atomic_output, json_dumps, write_text_atomic
+from mocorecon.io.atomic import AtomicGroup, json_dumps
 
 __all__ = [
     "LPS_TO_RAS",
     "SliceGroup",
     "affine_lps",
     "affine_ras",
+    "nifti_image",
     "read_nifti",
+    "save_nifti",
     "sidecar_path",
     "stack_affine",
     "to_numpy",
@@ -468,9 +470,10 @@ def write_nifti(
     complex_output : bool, optional
         Write complex64 (real input gets a zero imaginary part). Default: magnitude float32.
     sidecar : mapping, optional
-        Content of the JSON sidecar (:func:`sidecar_path`), written atomically after the image.
-        It is serialised before anything is written, so a non-serialisable sidecar leaves
-        existing outputs untouched.
+        Content of the JSON sidecar (:func:`sidecar_path`). It is serialised before anything
+        is written, so a non-serialisable sidecar leaves existing outputs untouched. Image and
+        sidecar are staged together and renamed image first, sidecar last
+        (:class:`~mocorecon.io.atomic.AtomicGroup`): a failure replaces neither.
 
     Returns
     -------
@@ -489,6 +492,23 @@ def write_nifti(
     the qform can only hold its closest rotation; the sform stays exact.
     """
     target = Path(os.fspath(path))
+    img = nifti_image(image, affine_lps, complex_output=complex_output, name=str(target))
+    sidecar_text = json_dumps(dict(sidecar)) if sidecar is not None else None
+    with AtomicGroup() as group:
+        save_nifti(img, group.stage(target))
+        if sidecar_text is not None:
+            group.stage(sidecar_path(target)).write_text(sidecar_text, encoding="utf-8")
+        group.commit()
+    return target
+
+
+def nifti_image(image: Any, affine_lps: ArrayLike, *, complex_output: bool = False,
+                name: str = "output") -> nib.Nifti1Image:
+    """The NIfTI-1 image :func:`write_nifti` writes, built in memory (nothing is written).
+
+    Parameters are those of :func:`write_nifti`; ``name`` is the output named in errors.
+    """
+    target = Path(name)
     _nifti_kind(target)
     aff = _affine4(affine_lps)
     data = to_numpy(image)
@@ -508,8 +528,6 @@ def write_nifti(
             np.float32
         )
     data = np.ascontiguousarray(data)
-    sidecar_text = json_dumps(dict(sidecar)) if sidecar is not None else None
-
     ras = affine_ras(aff)
     img = nib.Nifti1Image(data, ras)
     hdr = img.header
@@ -518,11 +536,17 @@ def write_nifti(
     img.set_qform(ras, code=1)
     hdr.set_xyzt_units(xyz="mm", t="sec")
     hdr["descrip"] = b"mocorecon"
-    with atomic_output(target) as tmp:
-        nib.save(img, tmp)
-    if sidecar_text is not None:
-        write_text_atomic(sidecar_path(target), sidecar_text)
-    return target
+    return img
+
+
+def save_nifti(img: nib.Nifti1Image, path: str | os.PathLike[str]) -> Path:
+    """Save ``img`` to ``path`` as it is (no temporary file): for staged temporaries.
+
+    The format follows the name (``.nii.gz`` is gzip-compressed), as nibabel decides it.
+    """
+    p = Path(os.fspath(path))
+    nib.save(img, p)
+    return p
 
 
 def read_nifti(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:

@@ -19,17 +19,25 @@ from mocorecon.errors import InputError
 from mocorecon.io.atomic import atomic_output
 from mocorecon.io.nifti import to_numpy
 
-__all__ = ["write_comparison_png", "write_motion_plot"]
+__all__ = ["motion_plot_figure", "save_png", "write_comparison_png", "write_motion_plot"]
 
 _AXIS_COLOURS = ("tab:red", "tab:green", "tab:blue")
 
 
-def _save_png(fig: Figure, path: str | os.PathLike[str], dpi: int) -> Path:
+def save_png(fig: Figure, path: str | os.PathLike[str], dpi: int = 120, *, atomic: bool = True) -> Path:
+    """Render ``fig`` as PNG to ``path``: atomically, or straight into ``path`` (a staged
+    temporary file) with ``atomic=False``."""
     target = Path(os.fspath(path))
     FigureCanvasAgg(fig)
+    if not atomic:
+        fig.savefig(target, format="png", dpi=dpi)
+        return target
     with atomic_output(target) as tmp:
         fig.savefig(tmp, format="png", dpi=dpi)
     return target
+
+
+_save_png = save_png
 
 
 def write_motion_plot(
@@ -42,12 +50,27 @@ def write_motion_plot(
     title: str | None = None,
     dpi: int = 120,
 ) -> Path:
-    """Plot rotations and translations over time as a two-panel PNG.
+    """Plot rotations and translations over time as a two-panel PNG (written atomically).
+
+    See :func:`motion_plot_figure` for the parameters; ``path`` is the PNG (missing folders are
+    created) and ``dpi`` its resolution.
+    """
+    fig = motion_plot_figure(times_s, rotations_deg, translations_mm, t_ref_s=t_ref_s, title=title)
+    return save_png(fig, path, dpi)
+
+
+def motion_plot_figure(
+    times_s: Any,
+    rotations_deg: Any,
+    translations_mm: Any,
+    *,
+    t_ref_s: float,
+    title: str | None = None,
+) -> Figure:
+    """The two-panel figure of :func:`write_motion_plot`, in memory (nothing is written).
 
     Parameters
     ----------
-    path : str or os.PathLike
-        Output PNG; missing folders are created.
     times_s : array_like, shape (T,)
         Sample times, s (float64; any clock, e.g. scanner time).
     rotations_deg : array_like, shape (T, 3)
@@ -59,13 +82,10 @@ def write_motion_plot(
         Reference time, s (same clock as ``times_s``), marked by a vertical line.
     title : str, optional
         Figure title (default "Motion relative to reference").
-    dpi : int, optional
-        Resolution of the PNG.
 
     Returns
     -------
-    pathlib.Path
-        The PNG path.
+    matplotlib.figure.Figure
 
     Raises
     ------
@@ -106,7 +126,7 @@ def write_motion_plot(
         panel.legend(loc="best", fontsize="small")
     ax_t.set_xlabel("Time (s)")
     fig.suptitle(title if title is not None else "Motion relative to reference")
-    return _save_png(fig, path, dpi)
+    return fig
 
 
 def _as_volume(name: str, v: Any) -> np.ndarray:

@@ -126,6 +126,9 @@ class RawData:
         there are none.
     calib_e1, calib_e2, calib_slice : numpy.ndarray or None
         int64, ``(n_cal,)``. Their encoding counters.
+    calib_time_s : numpy.ndarray or None
+        float64, ``(n_cal,)``. Scanner time of each calibration readout, s (so that motion
+        can be matched to them); ``None`` gives the time of the first imaging readout.
     noise : numpy.ndarray or None
         complex64, ``(n_noise_samples, n_coils)``. Samples of all noise readouts stacked, same
         sign convention; ``None`` if there are none.
@@ -157,6 +160,8 @@ class RawData:
         False when every imaging time stamp is zero; ``None`` computes it from ``time_s``.
     sample_time_us : float
         Dwell time of the imaging readouts, µs (0 if unknown).
+    noise_sample_time_us : float
+        Dwell time of the noise readouts, µs (0 if unknown: taken equal to the imaging one).
     """
 
     kspace: npt.NDArray[np.complex64]
@@ -187,6 +192,7 @@ class RawData:
     calib_e1: npt.NDArray[np.int64] | None = None
     calib_e2: npt.NDArray[np.int64] | None = None
     calib_slice: npt.NDArray[np.int64] | None = None
+    calib_time_s: npt.NDArray[np.float64] | None = None
     noise: npt.NDArray[np.complex64] | None = None
     traj: npt.NDArray[np.float32] | None = None
     e1_limits: tuple[int, int] | None = None
@@ -203,6 +209,7 @@ class RawData:
     warnings: list[str] = field(default_factory=list)
     has_timestamps: bool | None = None
     sample_time_us: float = 0.0
+    noise_sample_time_us: float = 0.0
 
     def __post_init__(self) -> None:
         k = np.asarray(self.kspace)
@@ -266,8 +273,16 @@ class RawData:
             n_cal = ck.shape[0]
             for name in ("calib_e1", "calib_e2", "calib_slice"):
                 setattr(self, name, _int_vector(name, getattr(self, name), n_cal))
+            first = float(np.min(self.time_s)) if n else 0.0
+            ct = np.full(n_cal, first) if self.calib_time_s is None else np.asarray(self.calib_time_s, np.float64)
+            if ct.ndim == 0:
+                ct = np.full(n_cal, float(ct))
+            if ct.shape != (n_cal,) or not np.all(np.isfinite(ct)):
+                raise ValueError(f"RawData.calib_time_s: shape {ct.shape} or values invalid, "
+                                 f"expected ({n_cal},) finite")
+            self.calib_time_s = ct
         else:
-            self.calib_e1 = self.calib_e2 = self.calib_slice = None
+            self.calib_e1 = self.calib_e2 = self.calib_slice = self.calib_time_s = None
 
         if self.noise is not None:
             nz = np.asarray(self.noise)
@@ -299,6 +314,7 @@ class RawData:
         if self.has_timestamps is None:
             self.has_timestamps = bool(np.any(self.time_s != 0))
         self.sample_time_us = float(self.sample_time_us)
+        self.noise_sample_time_us = float(self.noise_sample_time_us)
 
     # ------------------------------------------------------------------ properties
     @property

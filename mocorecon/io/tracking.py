@@ -9,8 +9,11 @@ Formats (``read_tracking(path, format)``):
 
 ``csv``
     Header row ``time,tx,ty,tz,qw,qx,qy,qz``; then one row per sample: time (s), translation
-    (mm), unit quaternion with the scalar first. Blank lines and ``#`` comment lines are
-    skipped.
+    (mm), unit quaternion with the scalar first. Fields are separated by commas, tabs,
+    semicolons or spaces (the header's separator is used for every row). Blank lines and
+    ``#`` comment lines are skipped. The rows are parsed in one vectorised pass (a 10^6-row
+    log in about a second); only a file with a bad row is read again line by line, for a
+    message naming that line.
 ``xpace``
     The libXPACE log of the Moire Phase Tracking system. Line layouts::
 
@@ -32,11 +35,15 @@ Formats (``read_tracking(path, format)``):
     (whitespace- or comma-separated). ``#`` starts a comment. The pose may be affine.
 
 Every error is an :class:`~mocorecon.errors.InputError` with a one-line message of the form
-``"<file>:<line>: <cause>"``.
+``"<file>:<line>: <cause>"``. Values are checked to be plausible, not only finite: times within
+:data:`MAX_ABS_TIME_S`, translations within :data:`MAX_ABS_TRANSLATION_MM`, quaternion norms
+within a factor :data:`QUATERNION_NORM_RANGE` of 1 (so that nothing overflows later).
+Files may start with a UTF-8 byte-order mark.
 """
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import re
@@ -80,6 +87,16 @@ QUATERNION_NORM_TOL = 1e-3
 RIGID_TOL = 1e-4
 #: Tolerance on the last row ``[0, 0, 0, 1]`` of a pose in the matrices format.
 LAST_ROW_TOL = 1e-6
+#: Largest plausible |time| in a log, s (about 3000 years; epoch seconds are 1.7e9).
+MAX_ABS_TIME_S = 1e11
+#: Largest plausible |translation| in a log, mm (1 km).
+MAX_ABS_TRANSLATION_MM = 1e6
+#: A quaternion norm outside [1/r, r] is an error, not something to normalise.
+QUATERNION_NORM_RANGE = 1e6
+#: Rigidity tolerance of poses the pipeline interpolates (``R^T R - I``, max abs).
+POSE_RIGID_TOL = 1e-4
+#: Separators a csv log may use, tried in this order on the header.
+CSV_DELIMITERS = (",", "\t", ";", None)
 
 _XPACE_STATUS = {"+": "ok", "~": "suspect", "!": "error"}
 _XPACE_DECISION = {"+": "accept", "-": "reject", "*": "off"}
@@ -113,6 +130,8 @@ class TrackingLog:
         Tracking-system frame counters of the kept samples (XPACE only).
     initial_pose : numpy.ndarray, shape (4, 4), float64, optional
         XPACE initial (reference) marker pose in device coordinates, mm, from the ``@`` line.
+    line_numbers : sequence of int, optional
+        1-based line of each kept sample in :attr:`source`, for messages.
     """
 
     times_s: np.ndarray
@@ -122,6 +141,7 @@ class TrackingLog:
     n_missing: int = 0
     frame_ids: np.ndarray | None = None
     initial_pose: np.ndarray | None = None
+    line_numbers: Sequence[int] | None = None
 
     def __post_init__(self) -> None:
         self.times_s = np.asarray(self.times_s, dtype=np.float64)
@@ -139,6 +159,28 @@ class TrackingLog:
 
     def __len__(self) -> int:
         return int(self.times_s.shape[0])
+
+    def line_of(self, i: int) -> str:
+        """``"<source>:<line>"`` of sample ``i`` (or ``"<source>: sample <i>"``)."""
+        if self.line_numbers is not None:
+            return f"{self.source}:{self.line_numbers[i]}"
+        return f"{self.source}: sample {i + 1}"
+
+    def require_rigid(self, tol: float = POSE_RIGID_TOL) -> None:
+        """Raise :class:`InputError` naming the line of the first pose that is not a rotation
+        plus a translation (the pipeline interpolates rigid poses only)."""
+        R = self.poses[:, :3, :3]
+        if R.shape[0] == 0:
+            return
+        dev = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-1, -2))
+        det = np.linalg.det(R)
+        bad = np.flatnonzero(~(dev <= tol) | ~(det > 0))
+        if bad.size:
+            i = int(bad[0])
+            why = (f"R^T R deviates from I by {dev[i]:.2g}" if not dev[i] <= tol
+                   else f"its rotation part is a reflection, det {det[i]:.3g}")
+            raise InputError(f"{self.line_of(i)}: pose is not rigid ({why}); motion correction needs "
+                             f"rigid poses ({bad.size} of {len(self)} are not)")
 
     def absolute_poses(self) -> np.ndarray:
         """Absolute marker poses ``poses @ initial_pose``, shape (N, 4, 4), device frame, mm.
@@ -158,12 +200,16 @@ def _name(path: PathLike) -> str:
     return os.fspath(path)
 
 
-def _read_lines(path: PathLike) -> list[str]:
-    """All lines of a text file without line terminators (CRLF or LF)."""
+def _read_lines(path: PathLike, limit: int | None = None) -> list[str]:
+    """All lines (or the first ``limit``) of a text file without line terminators (CRLF or LF);
+    a UTF-8 byte-order mark is dropped."""
     name = _name(path)
     try:
         with open(path, encoding="utf-8-sig", newline=None) as fh:
-            text = fh.read()
+            if limit is None:
+                text = fh.read()
+            else:
+                return [line.rstrip("\r\n") for _, line in zip(range(limit), fh)]
     except FileNotFoundError:
         raise InputError(f"{name}: file not found") from None
     except IsADirectoryError:
@@ -173,6 +219,12 @@ def _read_lines(path: PathLike) -> list[str]:
     except OSError as exc:
         raise InputError(f"{name}: cannot read ({exc.strerror})") from None
     return text.splitlines()
+
+
+def _check_plausible(value: float, where: str, what: str, limit: float, unit: str) -> float:
+    if abs(value) > limit:
+        raise InputError(f"{where}: {what} {value:.6g} {unit} is not plausible (more than {limit:g} {unit})")
+    return value
 
 
 def _float(token: str, where: str, what: str) -> float:
@@ -202,12 +254,34 @@ def _check_increasing(times: np.ndarray, line_nos: Sequence[int], name: str,
         )
 
 
-def _normalise_quaternions(q: np.ndarray, line_nos: Sequence[int], name: str) -> np.ndarray:
-    """Unit quaternions from finite ones (N, 4); zero norm is an error, a far-off norm warns."""
-    norm = np.linalg.norm(q, axis=-1)
+def _norms(q: np.ndarray) -> np.ndarray:
+    """Row norms of (N, 4) finite values without overflow or underflow: rows whose squared norm
+    leaves the float64 range are recomputed scaled by their largest component."""
+    n2 = np.einsum("ij,ij->i", q, q)
+    odd = np.flatnonzero(~np.isfinite(n2) | (n2 < 1e-250))
+    n2 = np.sqrt(n2, out=n2)
+    if odd.size:
+        sub = q[odd]
+        scale = np.abs(sub).max(axis=-1)
+        safe = np.where(scale > 0, scale, 1.0)
+        n2[odd] = scale * np.sqrt(np.square(sub / safe[:, None]).sum(axis=-1))
+    return n2
+
+
+def _normalise_quaternions(q: np.ndarray, line_nos: Sequence[int], name: str, *,
+                           in_place: bool = False) -> np.ndarray:
+    """Unit quaternions from finite ones (N, 4); zero norm or a norm outside
+    [1/QUATERNION_NORM_RANGE, QUATERNION_NORM_RANGE] is an error, a far-off norm warns.
+    ``in_place`` divides ``q`` itself (no copy of a large log)."""
+    norm = _norms(q)
     zero = np.flatnonzero(norm <= 1e-12)
     if zero.size:
         raise InputError(f"{name}:{line_nos[int(zero[0])]}: quaternion has zero norm")
+    absurd = np.flatnonzero((norm > QUATERNION_NORM_RANGE) | (norm < 1.0 / QUATERNION_NORM_RANGE))
+    if absurd.size:
+        i = int(absurd[0])
+        raise InputError(f"{name}:{line_nos[i]}: quaternion norm {norm[i]:.3g} is not close to 1 "
+                         "(expected a unit quaternion)")
     dev = np.abs(norm - 1.0)
     off = np.flatnonzero(dev > QUATERNION_NORM_TOL)
     if off.size:
@@ -219,21 +293,32 @@ def _normalise_quaternions(q: np.ndarray, line_nos: Sequence[int], name: str) ->
             TrackingWarning,
             stacklevel=4,
         )
+    if in_place:
+        q /= norm[:, None]
+        return q
     return q / norm[:, None]
 
 
 def _poses_from_quaternions(q_wxyz: np.ndarray, t_mm: np.ndarray) -> np.ndarray:
-    """Homogeneous poses (N, 4, 4) float64 from unit quaternions (N, 4) wxyz and mm (N, 3)."""
-    import torch
+    """Homogeneous poses (N, 4, 4) float64 from unit quaternions (N, 4) wxyz and mm (N, 3).
 
-    from ..geometry.transforms import Transform
-
-    T = Transform.from_quaternion(
-        torch.from_numpy(np.ascontiguousarray(q_wxyz, dtype=np.float64)),
-        torch.from_numpy(np.ascontiguousarray(t_mm, dtype=np.float64)),
-    )
-    poses = T.matrix.detach().cpu().numpy().astype(np.float64, copy=True)
-    poses[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
+    The rotation of a unit quaternion ``(w, x, y, z)`` (Hamilton, active), written straight
+    into one preallocated array: a 10^6-sample log needs 128 MB here and no copies.
+    """
+    w, x, y, z = (np.ascontiguousarray(q_wxyz[:, i], dtype=np.float64) for i in range(4))
+    n = w.shape[0]
+    poses = np.zeros((n, 4, 4), dtype=np.float64)
+    poses[:, 0, 0] = 1.0 - 2.0 * (y * y + z * z)
+    poses[:, 0, 1] = 2.0 * (x * y - w * z)
+    poses[:, 0, 2] = 2.0 * (x * z + w * y)
+    poses[:, 1, 0] = 2.0 * (x * y + w * z)
+    poses[:, 1, 1] = 1.0 - 2.0 * (x * x + z * z)
+    poses[:, 1, 2] = 2.0 * (y * z - w * x)
+    poses[:, 2, 0] = 2.0 * (x * z - w * y)
+    poses[:, 2, 1] = 2.0 * (y * z + w * x)
+    poses[:, 2, 2] = 1.0 - 2.0 * (x * x + y * y)
+    poses[:, :3, 3] = t_mm
+    poses[:, 3, 3] = 1.0
     return poses
 
 
@@ -245,15 +330,36 @@ def _content_lines(lines: Sequence[str]) -> Iterator[tuple[int, str]]:
             yield i, line
 
 
+def _csv_delimiter(line: str) -> str | None | bool:
+    """The separator of a csv header line (``","``, ``"\\t"``, ``";"`` or None for spaces), or
+    False when the line is not the csv header."""
+    for d in CSV_DELIMITERS:
+        fields = line.split(d) if d is not None else line.split()
+        if tuple(f.strip().lower() for f in fields) == CSV_HEADER:
+            return d
+    return False
+
+
 def _is_csv_header(line: str) -> bool:
-    return tuple(f.strip().lower() for f in line.split(",")) == CSV_HEADER
+    return _csv_delimiter(line) is not False
+
+
+def _is_matrices_line(line: str) -> bool:
+    tokens = line.split("#", 1)[0].replace(",", " ").split()
+    if len(tokens) != 17:
+        return False
+    try:
+        [float(t) for t in tokens]
+    except ValueError:
+        return False
+    return True
 
 
 # --------------------------------------------------------------------------------- readers
 
 
 def detect_format(path: PathLike) -> str:
-    """Guess a tracking log's format from its first non-blank line.
+    """Tell a tracking log's format from its first lines.
 
     Parameters
     ----------
@@ -263,19 +369,37 @@ def detect_format(path: PathLike) -> str:
     Returns
     -------
     str
-        ``"xpace"`` if that line is ``# libXPACE log file``, ``"csv"`` if it is the csv
-        header ``time,tx,ty,tz,qw,qx,qy,qz``, otherwise ``"matrices"``.
+        ``"xpace"`` if the first non-blank line is ``# libXPACE log file``; otherwise, skipping
+        blank and ``#`` comment lines, ``"csv"`` if the first content line is the csv header
+        ``time,tx,ty,tz,qw,qx,qy,qz`` (separated by commas, tabs, semicolons or spaces), and
+        ``"matrices"`` if it holds 17 numbers.
+
+    Raises
+    ------
+    InputError
+        When no format fits: the message names the line and lists the formats tried.
     """
-    for raw in _read_lines(path):
+    name = _name(path)
+    first = True
+    for line_no, raw in enumerate(_read_lines(path, limit=10_000), start=1):
         line = raw.strip()
         if not line:
             continue
-        if line == XPACE_MAGIC:
+        if first and line == XPACE_MAGIC:
             return "xpace"
+        first = False
+        if line.startswith("#"):
+            continue
         if _is_csv_header(line):
             return "csv"
-        return "matrices"
-    return "matrices"
+        if _is_matrices_line(line):
+            return "matrices"
+        shown = line if len(line) <= 60 else line[:57] + "..."
+        raise InputError(
+            f"{name}:{line_no}: cannot tell the tracking-log format from {shown!r}; tried xpace (first line "
+            f"{XPACE_MAGIC!r}), csv (header {','.join(CSV_HEADER)}, separated by commas, tabs, semicolons "
+            "or spaces) and matrices (time and 16 pose entries per line); set tracking_format")
+    raise InputError(f"{name}: no content lines: not a tracking log (tried xpace, csv and matrices)")
 
 
 def read_tracking(path: PathLike, format: str = "auto") -> TrackingLog:
@@ -312,37 +436,98 @@ def read_tracking(path: PathLike, format: str = "auto") -> TrackingLog:
     return readers[fmt](path)
 
 
+_DELIMITER_NAMES = {",": "comma", "\t": "tab", ";": "semicolon", None: "space"}
+
+
+def _csv_header(path: PathLike) -> tuple[int, str | None]:
+    """(line number, separator) of the csv header: the first non-blank, non-comment line."""
+    name = _name(path)
+    for line_no, raw in enumerate(_read_lines(path, limit=10_000), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        d = _csv_delimiter(line)
+        if d is False:
+            raise InputError(
+                f"{name}:{line_no}: expected the header {','.join(CSV_HEADER)}, got {line!r}"
+            )
+        return line_no, d  # type: ignore[return-value]
+    raise InputError(f"{name}: empty file, expected the header {','.join(CSV_HEADER)}")
+
+
+class _ContentLineNumbers:
+    """Line numbers of the data rows after line ``after``, found (once) only when asked for:
+    row ``i`` is on line ``after + 1 + i`` unless blank or comment lines come between."""
+
+    def __init__(self, path: PathLike, after: int, n: int) -> None:
+        self._path, self._after, self._n = path, after, n
+        self._lines: list[int] | None = None
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i: int) -> int:
+        if self._lines is None:
+            lines = _read_lines(self._path)
+            self._lines = [k for k, line in enumerate(lines, start=1) if k > self._after
+                           and line.strip() and not line.strip().startswith("#")]
+        return self._lines[i]
+
+
 def _read_csv(path: PathLike) -> TrackingLog:
     name = _name(path)
-    rows = _content_lines(_read_lines(path))
-    first = next(rows, None)
-    if first is None:
-        raise InputError(f"{name}: empty file, expected the header {','.join(CSV_HEADER)}")
-    line_no, header = first
-    if not _is_csv_header(header):
-        raise InputError(
-            f"{name}:{line_no}: expected the header {','.join(CSV_HEADER)}, got {header!r}"
-        )
+    header_line, delim = _csv_header(path)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # loadtxt warns on no data
+            data = np.loadtxt(path, delimiter=delim, comments="#", dtype=np.float64, ndmin=2,
+                              skiprows=header_line, encoding="utf-8")
+    except (ValueError, OSError, UnicodeDecodeError):
+        data = None
+    if (data is None or data.shape[0] == 0 or data.shape[1] != len(CSV_HEADER)
+            or not np.isfinite(data).all() or np.abs(data[:, 0]).max() > MAX_ABS_TIME_S
+            or np.abs(data[:, 1:4]).max() > MAX_ABS_TRANSLATION_MM):
+        return _read_csv_lines(path, header_line, delim)  # names the line at fault
+    line_nos = _ContentLineNumbers(path, header_line, data.shape[0])
+    return _csv_log(name, data, line_nos)
+
+
+def _csv_log(name: str, data: np.ndarray, line_nos: Sequence[int]) -> TrackingLog:
+    """Times and poses from the (N, 8) rows (``data`` is used up: normalised in place)."""
+    times = data[:, 0].copy()
+    _check_increasing(times, line_nos, name)
+    q = _normalise_quaternions(data[:, 4:8], line_nos, name, in_place=True)
+    poses = _poses_from_quaternions(q, data[:, 1:4])
+    del data, q
+    return TrackingLog(times_s=times, poses=poses, format="csv", source=name, n_missing=0,
+                       line_numbers=line_nos)
+
+
+def _read_csv_lines(path: PathLike, header_line: int, delim: str | None) -> TrackingLog:
+    """The same as :func:`_read_csv`, one line at a time: slow, for the message naming the line."""
+    name = _name(path)
+    sep = _DELIMITER_NAMES[delim]
     values: list[list[float]] = []
     line_nos: list[int] = []
-    for line_no, line in rows:
-        fields = line.split(",")
+    for line_no, line in _content_lines(_read_lines(path)):
+        if line_no <= header_line:
+            continue
+        fields = line.split(delim) if delim is not None else line.split()
         where = f"{name}:{line_no}"
         if len(fields) != len(CSV_HEADER):
             raise InputError(
-                f"{where}: expected {len(CSV_HEADER)} comma-separated fields "
+                f"{where}: expected {len(CSV_HEADER)} {sep}-separated fields "
                 f"({','.join(CSV_HEADER)}), got {len(fields)}"
             )
-        values.append([_float(f.strip(), where, col) for f, col in zip(fields, CSV_HEADER)])
+        row = [_float(f.strip(), where, col) for f, col in zip(fields, CSV_HEADER)]
+        _check_plausible(row[0], where, "time", MAX_ABS_TIME_S, "s")
+        for v, col in zip(row[1:4], CSV_HEADER[1:4]):
+            _check_plausible(v, where, col, MAX_ABS_TRANSLATION_MM, "mm")
+        values.append(row)
         line_nos.append(line_no)
     if not values:
         raise InputError(f"{name}: no data rows after the header")
-    data = np.asarray(values, dtype=np.float64)
-    times = data[:, 0]
-    _check_increasing(times, line_nos, name)
-    q = _normalise_quaternions(data[:, 4:8], line_nos, name)
-    poses = _poses_from_quaternions(q, data[:, 1:4])
-    return TrackingLog(times_s=times, poses=poses, format="csv", source=name, n_missing=0)
+    return _csv_log(name, np.asarray(values, dtype=np.float64), line_nos)
 
 
 def _parse_xpace_pose(tokens: Sequence[str], where: str) -> tuple[list[float], list[float]]:
@@ -352,6 +537,8 @@ def _parse_xpace_pose(tokens: Sequence[str], where: str) -> tuple[list[float], l
         raise InputError(f"{where}: expected a pose 'x y z ( qx qy qz ) q0', got {got!r}")
     labels = ("x", "y", "z", None, "qx", "qy", "qz", None, "q0")
     vals = {lab: _float(tok, where, lab) for tok, lab in zip(tokens, labels) if lab is not None}
+    for lab in ("x", "y", "z"):
+        _check_plausible(vals[lab], where, lab, MAX_ABS_TRANSLATION_MM, "mm")
     return [vals["x"], vals["y"], vals["z"]], [vals["q0"], vals["qx"], vals["qy"], vals["qz"]]
 
 
@@ -382,6 +569,7 @@ def _parse_xpace_sample(tokens: Sequence[str], where: str
     except ValueError:
         raise InputError(f"{where}: frame number is not an integer: {tokens[0]!r}") from None
     time_us = _float(tokens[1], where, "time_us")
+    _check_plausible(time_us, where, "time_us", MAX_ABS_TIME_S * 1e6, "us")
     t, q = _parse_xpace_pose(tokens[2:11], where)
     return frame, time_us, t, q
 
@@ -460,6 +648,7 @@ def _read_xpace(path: PathLike) -> TrackingLog:
         n_missing=n_missing,
         frame_ids=np.asarray(frames, dtype=np.int64),
         initial_pose=initial_pose,
+        line_numbers=line_nos,
     )
 
 
@@ -481,6 +670,9 @@ def _read_matrices(path: PathLike) -> TrackingLog:
             )
         labels = ["time"] + [f"pose[{r},{c}]" for r in range(4) for c in range(4)]
         vals = [_float(tok, where, lab) for tok, lab in zip(tokens, labels)]
+        _check_plausible(vals[0], where, "time", MAX_ABS_TIME_S, "s")
+        for k in (4, 8, 12):
+            _check_plausible(vals[k], where, labels[k], MAX_ABS_TRANSLATION_MM, "mm")
         last = vals[13:17]
         if max(abs(a - b) for a, b in zip(last, (0.0, 0.0, 0.0, 1.0))) > LAST_ROW_TOL:
             raise InputError(f"{where}: last row of the pose must be [0 0 0 1], got {last}")
@@ -493,7 +685,8 @@ def _read_matrices(path: PathLike) -> TrackingLog:
     _check_increasing(t, line_nos, name)
     poses = np.asarray(mats, dtype=np.float64).reshape(-1, 4, 4)
     poses[:, 3, :] = (0.0, 0.0, 0.0, 1.0)
-    return TrackingLog(times_s=t, poses=poses, format="matrices", source=name, n_missing=0)
+    return TrackingLog(times_s=t, poses=poses, format="matrices", source=name, n_missing=0,
+                       line_numbers=line_nos)
 
 
 # ------------------------------------------------------------------------ cross-calibration
@@ -552,9 +745,11 @@ def read_cross_calibration(source: Any, *, origin: str = "<inline>") -> np.ndarr
         if not path.is_file():
             raise InputError(f"{origin}: cross-calibration file not found")
         try:
+            with open(path, encoding="utf-8-sig") as fh:  # a byte-order mark is fine, as in logs
+                text = fh.read(1 << 16)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # loadtxt warns on an empty file
-                m = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
+                m = np.loadtxt(io.StringIO(text), dtype=np.float64, comments="#", ndmin=2)
         except (ValueError, OSError, UnicodeDecodeError) as exc:
             msg = " ".join(str(exc).split())
             raise InputError(

@@ -7,12 +7,14 @@ Same semantics and scaling as :class:`~mocorecon.operators.nufft.NUFFT` for on-g
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
 from .base import LinearOperator
 
-__all__ = ["CartesianSenseOp", "fftc", "ifftc"]
+__all__ = ["CartesianSenseOp", "fftc", "ifftc", "grid_samples", "on_grid_indices"]
 
 
 def fftc(x: Tensor, ndim: int) -> Tensor:
@@ -57,3 +59,48 @@ class CartesianSenseOp(LinearOperator):
     def normal(self, x: Tensor) -> Tensor:
         k = fftc(x.unsqueeze(-self.nd - 1) * self.maps, self.nd) * (self.mask * self.mask)
         return (ifftc(k, self.nd) * self.maps.conj()).sum(-self.nd - 1)
+
+
+def on_grid_indices(omega: Tensor, im_size: tuple[int, ...]) -> Tensor | None:
+    """Integer Cartesian indices (ndim, K) if every position (rad/voxel) is on the grid."""
+    n = torch.as_tensor(im_size, dtype=omega.dtype, device=omega.device)[:, None]
+    m = omega * n / (2 * math.pi)
+    mr = torch.round(m)
+    if m.numel() == 0 or (m - mr).abs().max() > 1e-4:
+        return None
+    idx = mr.long() + (n.long() // 2)
+    if (idx < 0).any() or (idx >= n.long()).any():
+        return None
+    return idx
+
+
+def grid_samples(y: Tensor, omega: Tensor, im_size: tuple[int, ...]) -> tuple[Tensor, Tensor] | None:
+    """Put on-grid samples on the Cartesian grid for :class:`CartesianSenseOp`.
+
+    Parameters
+    ----------
+    y : Tensor (C, K)
+    omega : Tensor (ndim, K), rad/voxel
+
+    Returns
+    -------
+    ygrid : Tensor (C, *N)
+        Repeats summed and divided by ``sqrt(n)``; zero where nothing was sampled.
+    weight : Tensor (*N)
+        ``sqrt(n)``, the mask of :class:`CartesianSenseOp`. None when a sample is off the grid.
+    """
+    idx = on_grid_indices(omega, im_size)
+    if idx is None:
+        return None
+    dev = y.device
+    lin = torch.zeros(idx.shape[1], dtype=torch.long, device=dev)
+    for d in range(len(im_size)):
+        lin = lin * im_size[d] + idx[d]
+    total = math.prod(im_size)
+    counts = torch.zeros(total, dtype=torch.float64, device=dev).index_add_(
+        0, lin, torch.ones(lin.numel(), dtype=torch.float64, device=dev)).reshape(im_size)
+    ygrid = torch.zeros(y.shape[0], total, dtype=y.dtype, device=dev).index_add_(1, lin, y).reshape(
+        y.shape[0], *im_size)
+    weight = torch.sqrt(counts)
+    ygrid = torch.where(counts > 0, ygrid / weight.clamp_min(1).to(y.dtype), torch.zeros_like(ygrid))
+    return ygrid, weight

@@ -1,6 +1,6 @@
 """``mocorecon demo``: simulate, reconstruct three ways, compare with the truth.
 
-1. :func:`~mocorecon.pipeline.simulate.simulate` writes a moving analytic phantom (ISMRMRD,
+1. :func:`~mocorecon.sim.simulate.simulate` writes a moving analytic phantom (ISMRMRD,
    tracking log, cross-calibration, truth).
 2. Three reconstructions: motion-free data, moving data uncorrected, moving data corrected.
 3. NRMSE and SSIM of each against the truth, printed, and a PNG with three orthogonal slices
@@ -18,9 +18,9 @@ import numpy as np
 from ..io.nifti import read_nifti
 from ..io.plots import write_comparison_png
 from ..metrics import nrmse, ssim
+from ..sim.simulate import simulate
 from .config import load_config
 from .run import reconstruct
-from .simulate import simulate
 
 __all__ = ["run_demo", "SIMULATION"]
 

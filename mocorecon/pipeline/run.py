@@ -35,7 +35,8 @@ from ..errors import ConfigError, InputError
 from ..geometry.frames import slice_matrix
 from ..geometry.transforms import Transform
 from ..io.ismrmrd import read_ismrmrd
-from ..io.nifti import affine_lps, affine_ras, read_nifti, stack_affine, write_nifti
+from ..io.nifti import affine_lps, affine_ras, read_nifti, stack_affine
+from ..io.outputs import OutputPlan, group_path, plan_outputs, write_outputs
 from ..io.rawdata import RawData
 from ..io.tracking import read_cross_calibration, read_tracking
 from ..kspace.cartesian import cartesian_kspace
@@ -85,10 +86,20 @@ class Reconstruction:
     outputs: list[Path] = field(default_factory=list)
 
 
-def cross_calibration_for(cfg: ReconConfig, raw: RawData | None, fmt: str) -> np.ndarray:
-    """``X = patient_from_device`` from the config, or the default for the log format."""
+def cross_calibration_for(cfg: ReconConfig, raw: RawData | None, fmt: str,
+                          notes: list[str] | None = None) -> np.ndarray:
+    """``X = patient_from_device`` from the config, or the XPACE default.
+
+    The config gives a file, an inline 4x4 list or the word ``identity``. Without one, XPACE
+    logs (in the magnet's frame) take the patient-position matrix of the header, and that choice
+    is appended to ``notes`` (the sidecar's ``warnings``) and warned about; csv and matrices logs
+    are a usage error naming ``cross_calibration``, because a silent identity gives a wrong
+    correction.
+    """
     if cfg.cross_calibration is not None:
         src = cfg.cross_calibration
+        if isinstance(src, str) and src == "identity":
+            return np.eye(4)
         origin = f"{cfg.source}: cross_calibration"
         return read_cross_calibration(src if isinstance(src, list) else str(src), origin=origin)
     if fmt == "xpace":
@@ -97,12 +108,51 @@ def cross_calibration_for(cfg: ReconConfig, raw: RawData | None, fmt: str) -> np
             raise ConfigError(f"{cfg.source}: key 'cross_calibration': XPACE logs are in scanner "
                               f"coordinates and the patient position {pos or '(none)'!r} is not one of "
                               f"{', '.join(PATIENT_POSITION_DEVICE)}; give cross_calibration explicitly")
-        return PATIENT_POSITION_DEVICE[pos].copy()
-    return np.eye(4)
+        X = PATIENT_POSITION_DEVICE[pos].copy()
+        msg = (f"{cfg.tracking}: no cross_calibration given; using the XPACE default for patient position "
+               f"{pos}, patient_from_device = diag({', '.join(f'{v:g}' for v in np.diag(X)[:3])}) (set "
+               "cross_calibration to your site's calibration to override)")
+        if notes is not None:
+            notes.append(msg)
+        warnings.warn(msg, UserWarning, stacklevel=3)
+        return X
+    raise ConfigError(f"{cfg.source}: key 'cross_calibration' is required with a {fmt} tracking log "
+                      f"({cfg.tracking}): give the 4x4 patient_from_device matrix (a text file or an inline list), "
+                      "or 'identity' if the log is already in patient coordinates (--cross-calibration identity)")
 
 
-def _check_inputs(cfg: ReconConfig, write: bool) -> None:
-    """Cheap checks before any expensive work (paths exist, output folder writable)."""
+def _read_log(cfg: ReconConfig) -> Any:
+    """The tracking log, checked to hold rigid poses (errors name the file and line)."""
+    log_data = read_tracking(str(cfg.tracking), cfg.tracking_format)
+    log_data.require_rigid()
+    return log_data
+
+
+def _check_raw(cfg: ReconConfig, raw: RawData, nd: int, grid: tuple[int, ...], use_motion: bool) -> None:
+    """Data checks before the solve: some signal, and a problem that fits in memory."""
+    from ..memory import available_memory_bytes, estimate_recon_bytes, format_bytes
+
+    if not np.any(raw.kspace):
+        raise InputError(f"{cfg.kspace}: every imaging k-space sample is zero ({raw.n_readouts} readouts of "
+                         f"{raw.n_coils} coils): there is no signal to reconstruct")
+    n_solves = len(set(raw.slice.tolist())) if nd == 2 else 1
+    n_states = cfg.max_states if use_motion and cfg.coil_mode in ("auto", "states") else 1
+    need = estimate_recon_bytes(grid, raw.n_coils, raw.n_readouts * raw.n_samples // n_solves, n_states)
+    have = available_memory_bytes()
+    if have is not None and need > have:
+        em = "x".join(str(int(v)) for v in raw.encoded_matrix)
+        rm = "x".join(str(int(v)) for v in raw.recon_matrix)
+        field = ("reconSpace.matrixSize " + rm) if np.prod(raw.recon_matrix.astype(float)) >= np.prod(
+            raw.encoded_matrix.astype(float)) else ("encodedSpace.matrixSize " + em)
+        raise InputError(f"{cfg.kspace}: header: encoding[0].{field}: the reconstruction needs about "
+                         f"{format_bytes(need)} of memory (solve grid {'x'.join(map(str, grid))}, {raw.n_coils} "
+                         f"coils), more than the {format_bytes(have)} available")
+
+
+def _check_inputs(cfg: ReconConfig, write: bool) -> OutputPlan | None:
+    """Cheap checks before any expensive work: the inputs exist and, when writing, every output
+    path is resolved and checked against the inputs and its destination
+    (:func:`mocorecon.io.outputs.plan_outputs`); returns that plan."""
     for key in ("kspace", "tracking", "coil_maps"):
         p = getattr(cfg, key)
         if p is None:
@@ -111,36 +161,47 @@ def _check_inputs(cfg: ReconConfig, write: bool) -> None:
             raise InputError(f"{p}: {key} file not found")
         if Path(p).is_dir():
             raise InputError(f"{p}: {key} is a folder, not a file")
-    if isinstance(cfg.cross_calibration, Path) and not cfg.cross_calibration.exists():
-        raise InputError(f"{cfg.cross_calibration}: cross_calibration file not found")
-    if write:
-        folder = Path(cfg.output).resolve().parent
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise InputError(f"{folder}: cannot create the output folder ({exc.strerror})") from None
-        if not os.access(folder, os.W_OK):
-            raise InputError(f"{folder}: output folder is not writable")
+    if isinstance(cfg.cross_calibration, Path):
+        if not cfg.cross_calibration.exists():
+            raise InputError(f"{cfg.cross_calibration}: cross_calibration file not found")
+        if cfg.cross_calibration.is_dir():
+            raise InputError(f"{cfg.cross_calibration}: cross_calibration is a folder, not a file")
+    return plan_outputs(cfg) if write else None
 
 
-def _prewhiten(raw: RawData) -> tuple[np.ndarray, np.ndarray | None]:
+def _prewhiten(raw: RawData) -> tuple[np.ndarray, np.ndarray | None, float]:
     """Whiten coils with the noise covariance ``Psi = E[n n^H] = L L^H``: ``y <- L^-1 y``.
 
-    Returns the whitened k-space and ``L^-1`` (None when there is too little noise data).
+    The noise readouts' covariance is scaled by the ratio of their dwell time to the imaging
+    readouts' (``sample_time_us``): noise power per sample grows with the bandwidth, and
+    scanners often acquire noise at another bandwidth. Computed in float64.
+
+    Returns the whitened k-space, ``L^-1`` (None when there is too little noise data) and the
+    root-mean-square noise standard deviation of the coils, ``sqrt(trace(Psi) / C)``: the
+    image is divided by it, so whitened reconstructions are in SNR units (noise standard
+    deviation of one coil sample = 1) and do not depend on the file's scale.
     """
     if raw.noise is None or raw.noise.shape[0] < 2 * raw.n_coils:
-        return raw.kspace, None
+        return raw.kspace, None, 1.0
     n = torch.from_numpy(raw.noise.astype(np.complex128))
-    psi = (n.conj().T @ n).T / n.shape[0]
+    peak = float(n.abs().max())
+    if not (peak > 0 and np.isfinite(peak)):
+        warnings.warn(f"{raw.source}: noise readouts are all zero; not pre-whitening", UserWarning, stacklevel=3)
+        return raw.kspace, None, 1.0
+    ns = n / peak  # covariance of O(1) numbers, then scaled back: no under- or overflow
+    psi = (ns.conj().T @ ns).T / n.shape[0]
+    if raw.noise_sample_time_us > 0 and raw.sample_time_us > 0:
+        psi = psi * (raw.noise_sample_time_us / raw.sample_time_us)
     try:
         L = torch.linalg.cholesky(psi)
     except RuntimeError:
         warnings.warn(f"{raw.source}: noise covariance is not positive definite; not pre-whitening",
                       UserWarning, stacklevel=3)
-        return raw.kspace, None
-    Linv = torch.linalg.inv(L).to(torch.complex64)
-    y = torch.einsum("ij,rjs->ris", Linv, torch.from_numpy(raw.kspace))
-    return y.numpy(), Linv.numpy()
+        return raw.kspace, None, 1.0
+    Linv = torch.linalg.inv(L) / peak  # L^-1 of the unscaled covariance
+    y = torch.einsum("ij,rjs->ris", Linv.to(torch.complex64), torch.from_numpy(raw.kspace))
+    noise_rms = peak * float(torch.sqrt(torch.diagonal(psi).real.mean()))
+    return y.numpy(), Linv.to(torch.complex64).numpy(), noise_rms
 
 
 def _load_maps(cfg: ReconConfig, raw: RawData, nd: int, matrix: tuple[int, ...],
@@ -166,6 +227,8 @@ def _load_maps(cfg: ReconConfig, raw: RawData, nd: int, matrix: tuple[int, ...],
     if not np.isfinite(maps).all():
         raise InputError(f"{p}: coil_maps: contains non-finite values")
     maps = maps.astype(np.complex64)
+    if raw.kspace_sign == "conjugate":  # maps in the file's (vendor) convention, like its data
+        maps = np.conj(maps)
     if whiten is not None:  # the maps must see the same coil mixing as the data
         maps = np.einsum("ij,j...->i...", whiten, maps).astype(np.complex64)
     if nd == 2:  # index by idx.slice
@@ -199,8 +262,9 @@ def _slice_geometry(raw: RawData, rows: np.ndarray | None, src: str
 
 
 def _calibration(raw: RawData, whiten: np.ndarray | None, slice_index: int | None, nd: int
-                 ) -> tuple[Tensor, Tensor] | None:
-    """Calibration-only readouts (for coil maps) of one slice (2D) or all (3D), with positions."""
+                 ) -> tuple[Tensor, Tensor, np.ndarray] | None:
+    """Calibration-only readouts (for coil maps) of one slice (2D) or all (3D): samples,
+    nominal positions (rad/mm) and their rows in ``raw.calib_*``."""
     if raw.calib_kspace is None or raw.calib_kspace.shape[0] == 0 or raw.calib_kspace.shape[2] != raw.n_samples:
         return None
     sel = np.ones(raw.calib_kspace.shape[0], bool) if slice_index is None else raw.calib_slice == slice_index
@@ -212,7 +276,24 @@ def _calibration(raw: RawData, whiten: np.ndarray | None, slice_index: int | Non
     k = cartesian_kspace(raw.n_samples, int(raw.center_sample[0]), raw.calib_e1[sel],
                          raw.calib_e2[sel] if nd == 3 else None, raw.center_e1, raw.center_e2,
                          raw.encoded_fov_mm)[..., :nd]
-    return torch.from_numpy(np.ascontiguousarray(data)), k
+    return torch.from_numpy(np.ascontiguousarray(data)), k, np.nonzero(sel)[0]
+
+
+def _central_samples(kspace: np.ndarray, k_all: Tensor, rows: np.ndarray, acquired: Tensor,
+                     dv: tuple[float, ...], matrix: tuple[int, ...], size: int) -> tuple[Tensor, Tensor] | None:
+    """Samples of ``rows`` whose phase encodes lie in the central ``size`` lines: (C, K) and
+    their nominal positions (nd, K) in rad/voxel (for gathering ACS across repetitions)."""
+    if rows.size == 0:
+        return None
+    nd = len(matrix)
+    k = k_all[rows]  # (r, S, nd) rad/mm
+    kv = k * torch.tensor(dv, dtype=k.dtype)
+    half = torch.tensor([np.pi * min(size, m) / m for m in matrix], dtype=k.dtype)
+    central = (kv[:, :, 1:].abs() <= half[1:]).all(-1) & acquired[rows]  # (r, S)
+    if not bool(central.any()):
+        return None
+    y = torch.from_numpy(np.ascontiguousarray(kspace[rows])).permute(1, 0, 2)[:, central]
+    return y, kv[central].T.contiguous().reshape(nd, -1)
 
 
 def _grid(raw: RawData, nd: int) -> tuple[tuple[int, ...], tuple[float, ...], tuple[int, ...]]:
@@ -268,7 +349,7 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
         config = config_from_dict(config)
     cfg = config
     t_start = time.perf_counter()
-    _check_inputs(cfg, write)
+    plan = _check_inputs(cfg, write)
     notes: list[str] = []
 
     # ---- cheap inputs first: the log and the cross-calibration ----------------------------
@@ -276,8 +357,8 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
     use_motion = cfg.motion_correction and cfg.tracking is not None
     X = None
     if use_motion:
-        log_data = read_tracking(str(cfg.tracking), cfg.tracking_format)
-        if cfg.cross_calibration is not None:
+        log_data = _read_log(cfg)
+        if cfg.cross_calibration is not None or log_data.format != "xpace":
             X = cross_calibration_for(cfg, None, log_data.format)  # validated before the k-space
 
     # ---- k-space ----------------------------------------------------------------------------
@@ -287,6 +368,7 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
         raise InputError(f"{cfg.kspace}: trajectory {raw.trajectory!r} is not supported yet (Cartesian only)")
     nd = 3 if raw.is_3d else 2
     grid, dv, matrix = _grid(raw, nd)
+    _check_raw(cfg, raw, nd, grid, use_motion)
     motion = None
     if use_motion:
         assert log_data is not None
@@ -294,16 +376,24 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
             raise InputError(f"{cfg.kspace}: acquisitions have no time stamps; motion correction needs them "
                              "(set motion_correction: false to reconstruct without)")
         if X is None:
-            X = cross_calibration_for(cfg, raw, log_data.format)
+            X = cross_calibration_for(cfg, raw, log_data.format, notes=notes)
         motion = readout_motion(raw.time_s, log_data.times_s, log_data.poses, X,
                                 clock_offset_s=cfg.clock_offset, reference_time_s=cfg.reference_time,
                                 out_of_range=cfg.out_of_range, source=str(cfg.tracking))
-    kspace, whiten = _prewhiten(raw) if cfg.prewhiten else (raw.kspace, None)
+    motion_cal = None
+    if motion is not None and raw.calib_time_s is not None and raw.calib_time_s.size:
+        assert log_data is not None
+        # calibration readouts only inform the coil maps: beyond the log they take its end poses
+        motion_cal = readout_motion(raw.calib_time_s, log_data.times_s, log_data.poses, X,
+                                    clock_offset_s=cfg.clock_offset, reference_time_s=motion.t_ref_s,
+                                    out_of_range="clamp", source=str(cfg.tracking))
+    kspace, whiten, noise_rms = _prewhiten(raw) if cfg.prewhiten else (raw.kspace, None, 1.0)
     maps_user = _load_maps(cfg, raw, nd, matrix, whiten)
 
     opt = ReconOptions(lam=cfg.lambda_, max_iterations=cfg.iterations, tolerance=cfg.tolerance,
                        backend=cfg.backend, coil_mode=cfg.coil_mode, max_states=cfg.max_states,
-                       calibration_size=cfg.calibration_size, device=cfg.device)
+                       calibration_size=cfg.calibration_size, device=cfg.device,
+                       coil_maps_method=cfg.coil_maps_method)
     opt.validate()
 
     # ---- groups: volumes (repetition, contrast, phase, set) and, in 2D, slices -------------
@@ -332,16 +422,26 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
             if rows.size == 0:
                 continue
             B = None
+            cal_s = calibration
             if motion is not None:
-                A = motion.patient[rows]
                 S = S0[s]
-                B4 = S[None] @ A @ Transform.from_matrix(S).inverse().matrix[None]
+                S_inv = Transform.from_matrix(S).inverse().matrix
+                B4 = S[None] @ motion.patient[rows] @ S_inv[None]
                 if nd == 2:
                     B, tp = inplane_motion(B4)
                     for key in through:
                         through[key] = max(through[key], tp[key])
                 else:
                     B = B4
+                if calibration is not None and motion_cal is not None:
+                    Bc = S[None] @ motion_cal.patient[calibration[2]] @ S_inv[None]
+                    cal_s = (calibration[0], calibration[1], inplane_motion(Bc)[0] if nd == 2 else Bc)
+            if cal_s is not None:
+                cal_s = cal_s if len(cal_s) == 3 and motion is not None else cal_s[:2]
+            same_slice = np.ones(raw.n_readouts, bool) if s is None else raw.slice == s
+            others = np.nonzero(same_slice & ~sel)[0]
+            fallback = _central_samples(kspace, k_all, others, acquired, dv, matrix, cfg.calibration_size) \
+                if maps_s is None else None
             done += 1
             label = "volume " + ",".join(map(str, vk)) + (f" slice {s}" if s is not None else "")
 
@@ -352,15 +452,20 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
             try:
                 res = reconstruct_samples(
                     torch.from_numpy(np.ascontiguousarray(kspace[rows])), k_all[rows],
-                    matrix=grid, voxel_size_mm=dv, motion=B, sample_mask=acquired[rows], calibration=calibration,
-                    recon_matrix=matrix, coil_maps=maps_s, coil_maps_frame=cfg.coil_maps_frame, options=opt,
+                    matrix=grid, voxel_size_mm=dv, motion=B, sample_mask=acquired[rows], calibration=cal_s,
+                    calibration_fallback=fallback, whitening=whiten, recon_matrix=matrix, coil_maps=maps_s,
+                    coil_maps_frame=cfg.coil_maps_frame, options=opt,
                     callback=cb)
             except InputError as exc:
                 raise InputError(f"{cfg.kspace}: {label}: {exc}") from None
             if progress is not None and res.stats["iterations"] < cfg.iterations:  # converged early
                 progress(label, res.stats["iterations"], res.stats["iterations"], res.stats["residuals"][-1])
             missing = int((~acquired[rows]).sum())
-            images[(vk, s)] = _crop(res.image.cpu(), grid, matrix)
+            img = _crop(res.image.cpu(), grid, matrix)
+            if whiten is not None:  # SNR units: the image no longer depends on the file's scale
+                img = (img.to(torch.complex128) / noise_rms).to(img.dtype)
+            # complex output follows the file's own convention (conjugated back, DESIGN section 4)
+            images[(vk, s)] = torch.conj_physical(img) if raw.kspace_sign == "conjugate" else img
             per_recon.append({"volume": list(vk), "slice": s, "unacquired_samples": missing, **res.stats})
             log.info("%s: %d/%d done (%d CG iterations, backend %s)", label, done, total,
                      res.stats["iterations"], res.stats["backend"])
@@ -399,6 +504,8 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
         "motion_correction": motion is not None,
         "kspace_sign": raw.kspace_sign,
         "prewhitened": whiten is not None,
+        "image_units": "snr (noise standard deviation of one coil sample = 1)" if whiten is not None
+        else "data (the file's k-space units)",
         "matrix": list(matrix), "solve_grid": list(grid), "voxel_size_mm": list(dv),
         "dropped_samples": int(sum(r["dropped_samples"] for r in per_recon)),
         "unacquired_samples": int(sum(r["unacquired_samples"] for r in per_recon)),
@@ -428,29 +535,25 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
                 notes.append(msg)
                 warnings.warn(msg, UserWarning, stacklevel=2)
     result = Reconstruction(image=image, affine=affine_ras(aff_lps), affine_lps=aff_lps, stats=stats)
-    if write:
-        out = Path(cfg.output)
-        for gi, (img, aff) in enumerate(groups_out):
-            path = out if gi == 0 else _group_path(out, gi)
-            stats["wall_time_s"] = time.perf_counter() - t_start
-            result.outputs.append(write_nifti(path, img.numpy(), aff, complex_output=cfg.complex,
-                                              sidecar={**stats, "output": str(path), "slice_group": gi}))
+    if write:  # every output staged, then all renamed (sidecars last), or none: io/outputs.py
+        assert plan is not None
+        figure = None
         if cfg.motion_plot is not None and motion is not None:
-            from ..io.plots import write_motion_plot
+            from ..io.plots import motion_plot_figure
 
             order = np.argsort(raw.time_s)
             rot, trans = motion_parameters(motion.patient[torch.from_numpy(order)])
             t0 = float(raw.time_s[order][0])
-            result.outputs.append(write_motion_plot(cfg.motion_plot, raw.time_s[order] - t0, rot, trans,
-                                                    t_ref_s=motion.t_ref_s - t0,
-                                                    title=f"motion (patient frame, LPS) - {Path(cfg.kspace).name}"))
+            figure = motion_plot_figure(raw.time_s[order] - t0, rot, trans, t_ref_s=motion.t_ref_s - t0,
+                                        title=f"motion (patient frame, LPS) - {Path(cfg.kspace).name}")
+        stats["wall_time_s"] = time.perf_counter() - t_start
+        result.outputs = write_outputs(plan, [(img.numpy(), aff) for img, aff in groups_out], stats,
+                                       complex_output=cfg.complex, motion_plot=figure)
     return result
 
 
 def _group_path(out: Path, gi: int) -> Path:
-    name = out.name
-    ext = ".nii.gz" if name.endswith(".nii.gz") else ".nii"
-    return out.with_name(name[: -len(ext)] + f"_group{gi + 1}{ext}")
+    return group_path(out, gi)
 
 
 

@@ -1,4 +1,10 @@
-"""Conjugate gradients for Hermitian positive-definite systems, batched and complex."""
+"""Conjugate gradients for Hermitian positive-definite systems, batched and complex.
+
+Scale-safe: the system is solved for ``b / ||b||`` (norms computed overflow-safely) and the
+solution scaled back, so right-hand sides of any magnitude neither overflow nor underflow
+float32 dot products. It stops at ``max_iterations``, when every relative residual is below
+``tolerance``, or when a residual has not decreased over ``stall_iterations`` iterations.
+"""
 
 from __future__ import annotations
 
@@ -43,8 +49,18 @@ def _dot(a: Tensor, b: Tensor, dims: tuple[int, ...]) -> Tensor:
     return (a.conj() * b).sum(dim=dims)
 
 
+def _norm(a: Tensor, dims: tuple[int, ...]) -> Tensor:
+    """Euclidean norm over ``dims`` without overflow or underflow (divided by the peak
+    magnitude before squaring). Returns the batch shape."""
+    peak = a.abs().amax(dim=dims) if a.numel() else a.new_zeros(a.shape[: len(a.shape) - len(dims)]).real
+    safe = torch.where(peak > 0, peak, torch.ones_like(peak))
+    scaled = a / safe.reshape(*safe.shape, *([1] * len(dims))).to(a.dtype)
+    return torch.sqrt(_dot(scaled, scaled, dims).real) * peak
+
+
 def cg(normal_op: Callable[[Tensor], Tensor], rhs: Tensor, *, x0: Tensor | None = None,
        max_iterations: int = 30, tolerance: float = 1e-6, batch_ndim: int = 0,
+       stall_iterations: int = 10,
        callback: Callable[[int, Tensor, Tensor], None] | None = None) -> CGResult:
     """Solve ``A x = b`` for Hermitian positive-definite ``A`` by conjugate gradients.
 
@@ -63,6 +79,10 @@ def cg(normal_op: Callable[[Tensor], Tensor], rhs: Tensor, *, x0: Tensor | None 
     batch_ndim : int
         Number of leading batch axes. Each system gets its own step sizes and stops
         updating once converged.
+    stall_iterations : int
+        A system also stops when the best residual of the last ``stall_iterations``
+        iterations is no better than the best before them (checked from iteration
+        ``2 * stall_iterations`` on: CG's residual need not fall every iteration).
     callback : callable, optional
         Called as ``callback(iteration, x, relative_residual)`` after every iteration.
 
@@ -76,14 +96,22 @@ def cg(normal_op: Callable[[Tensor], Tensor], rhs: Tensor, *, x0: Tensor | None 
     def expand(v: Tensor) -> Tensor:
         return v.reshape(*bshape, *([1] * (rhs.ndim - batch_ndim)))
 
-    x = torch.zeros_like(rhs) if x0 is None else x0.clone().to(rhs.dtype)
-    r = rhs - normal_op(x) if x0 is not None else rhs.clone()
-    b_norm = torch.sqrt(_dot(rhs, rhs, dims).real).clamp_min(torch.finfo(rhs.real.dtype).tiny)
+    # Solve for b / ||b|| (any scale of b is safe in float32), scale back at the end.
+    beta = _norm(rhs, dims)
+    beta_safe = torch.where(beta > 0, beta, torch.ones_like(beta))
+    b = rhs / expand(beta_safe).to(rhs.dtype)
+
+    def unscale(v: Tensor) -> Tensor:
+        return v * expand(beta_safe).to(v.dtype)
+
+    x = torch.zeros_like(b) if x0 is None else x0.clone().to(b.dtype) / expand(beta_safe).to(b.dtype)
+    r = b - normal_op(x) if x0 is not None else b.clone()
+    b_norm = torch.sqrt(_dot(b, b, dims).real).clamp_min(torch.finfo(b.real.dtype).tiny)
     p = r.clone()
     rs = _dot(r, r, dims).real
     rel = torch.sqrt(rs) / b_norm
     residuals = [rel.detach()]
-    active = rel > tolerance
+    active = (rel > tolerance) & (beta > 0)
     it = 0
     while it < max_iterations and bool(active.any()):
         Ap = normal_op(p)
@@ -93,14 +121,19 @@ def cg(normal_op: Callable[[Tensor], Tensor], rhs: Tensor, *, x0: Tensor | None 
         x = x + expand(alpha).to(x.dtype) * p
         r = r - expand(alpha).to(r.dtype) * Ap
         rs_new = _dot(r, r, dims).real
-        beta = torch.where(active, rs_new / torch.where(rs > 0, rs, torch.ones_like(rs)),
-                           torch.zeros_like(rs))
-        p = torch.where(expand(active), r + expand(beta).to(r.dtype) * p, p)
+        beta_cg = torch.where(active, rs_new / torch.where(rs > 0, rs, torch.ones_like(rs)),
+                              torch.zeros_like(rs))
+        p = torch.where(expand(active), r + expand(beta_cg).to(r.dtype) * p, p)
         rs = torch.where(active, rs_new, rs)
         rel = torch.sqrt(rs) / b_norm
         residuals.append(rel.detach())
-        active = active & (rel > tolerance)
+        stalled = torch.zeros_like(active)
+        if it + 1 >= 2 * stall_iterations:  # the last window's best is no better than before it
+            hist = torch.stack(residuals)
+            stalled = hist[-stall_iterations:].amin(0) >= hist[:-stall_iterations].amin(0)
+        active = active & (rel > tolerance) & ~stalled & (pAp > 0)
         it += 1
         if callback is not None:
-            callback(it, x, rel)
-    return CGResult(x=x, iterations=it, residuals=residuals, converged=~active)
+            callback(it, unscale(x), rel)
+    converged = rel <= tolerance
+    return CGResult(x=unscale(x), iterations=it, residuals=residuals, converged=converged)

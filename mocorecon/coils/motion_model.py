@@ -1,0 +1,121 @@
+"""The coil model of a moving object: scanner-fixed maps seen from the reference pose.
+
+Maps estimated from data are fixed to the scanner. Seen from the reference pose of an object
+in motion state ``s`` they are ``C(B_s u0)`` (DESIGN section 3). :func:`reference_maps`
+builds the maps each motion state uses:
+
+- ``static``: the estimated maps as they are (the coils are taken to move with the object);
+- ``dominant``: one set, resampled with the pose most readouts share (the representative
+  readout of the largest cluster: a pose the readouts actually have); exact for inter-scan
+  motion;
+- ``states``: the readouts are binned into motion states, each with its own resampled maps
+  (and, in the encoding operator, its own Toeplitz kernel).
+
+Every state shares one support, the object in the reference pose: the calibration support
+(the object where it was while the calibration data were acquired) moved back by the
+calibration pose, slightly dilated. So that every state's maps are defined wherever the
+object is in that state, the estimated maps are first extended smoothly beyond their support
+by the largest displacement between a state and the calibration pose. Each state's maps are
+normalised the same way (``sum_c |C_sc|^2 = 1`` on the shared support), so the image carries
+the same scanner-fixed factor in every state.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..motion.states import dominant_state, motion_states, pose_features
+from .resample import dilate, extend_maps, normalize_maps, resample_maps, resample_mask
+
+__all__ = ["COIL_MODES", "CoilModel", "reference_maps"]
+
+COIL_MODES = ("auto", "static", "dominant", "states")
+
+
+@dataclass
+class CoilModel:
+    """Maps per motion state in the reference frame.
+
+    Attributes
+    ----------
+    maps : Tensor (S, C, *N)
+    state : Tensor of int (R,) or None
+        Motion state of every readout (None: one state).
+    mode : str
+        The model used (``static``, ``dominant``, ``states``).
+    info : dict
+        State poses, counts and spread (for the sidecar).
+    """
+
+    maps: Tensor
+    state: Tensor | None
+    mode: str
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def _displacement_mm(B: Tensor, ref: Tensor, radius_mm: float) -> Tensor:
+    """Feature distance (mm) between each motion (R, nd+1, nd+1) and one pose."""
+    f = pose_features(B.to(torch.float64), radius_mm)
+    g = pose_features(ref[None].to(torch.float64), radius_mm)
+    return torch.linalg.vector_norm(f - g, dim=1)
+
+
+def reference_maps(maps: Tensor, mask: Tensor, *, mode: str, motion: Tensor | None,
+                   calibration_pose: Tensor | None, voxel_size_mm: Any, max_states: int = 4,
+                   tolerance_mm: float = 2.0, radius_mm: float = 60.0, support_dilation: int = 2) -> CoilModel:
+    """Maps of every motion state, in the reference frame.
+
+    Parameters
+    ----------
+    maps : Tensor (C, *N)
+        Unit-norm scanner-fixed maps on ``mask``.
+    mask : Tensor of bool (*N)
+        Their support: the object while the calibration data were acquired (scanner frame).
+    mode : {"static", "dominant", "states"}
+    motion : Tensor (R, nd+1, nd+1) or None
+        Logical-frame motion of every readout (None: no motion, one state).
+    calibration_pose : Tensor (nd+1, nd+1) or None
+        Motion of the object during calibration (None: the reference pose).
+    voxel_size_mm : array-like (nd,)
+    max_states, tolerance_mm, radius_mm
+        Motion-state binning (see :func:`mocorecon.motion.states.motion_states`).
+
+    Returns
+    -------
+    CoilModel
+    """
+    nd = maps.ndim - 1
+    dv = torch.as_tensor(voxel_size_mm, dtype=torch.float64)
+    eye = torch.eye(nd + 1, dtype=torch.float64, device=maps.device)
+    cal = eye if calibration_pose is None else calibration_pose.to(maps.device, torch.float64)
+    support = mask if calibration_pose is None else resample_mask(mask, cal, dv)
+    support = dilate(support, support_dilation)
+    if motion is None or mode == "static":
+        ext = extend_maps(maps, mask, _extension_voxels(cal[None], cal, dv, radius_mm) + support_dilation)
+        return CoilModel(normalize_maps(ext, support)[None], None, "static" if motion is not None else "no-motion")
+    B = motion.to(maps.device, torch.float64)
+    if mode == "dominant":
+        r, Bd = dominant_state(B, radius_mm=radius_mm)
+        poses = Bd[None]
+        state = None
+        info: dict[str, Any] = {"dominant_readout": r}
+    elif mode == "states":
+        st = motion_states(B, max_states=max_states, tolerance_mm=tolerance_mm, radius_mm=radius_mm)
+        poses, state = st.motion, st.index
+        info = {"state_counts": st.counts.tolist(), "state_spread_mm": st.spread_mm}
+    else:
+        raise ValueError(f"coil_mode {mode!r}: choose one of static, dominant, states")
+    ext = extend_maps(maps, mask, _extension_voxels(poses, cal, dv, radius_mm) + support_dilation)
+    out = normalize_maps(resample_maps(ext, poses, dv), support)
+    return CoilModel(out, state, mode, info)
+
+
+def _extension_voxels(poses: Tensor, cal: Tensor, dv: Tensor, radius_mm: float) -> int:
+    """Voxels the maps must be extended by to cover the object in every pose."""
+    d = float(_displacement_mm(poses, cal, radius_mm).max()) if poses.numel() else 0.0
+    return int(math.ceil(d / float(dv.min()))) + 1

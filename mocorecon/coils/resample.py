@@ -1,0 +1,162 @@
+"""Coil maps on image grids: masks, dilation, normalisation, extension and resampling.
+
+Frames (DESIGN section 3): maps estimated from data are fixed to the scanner (the logical
+frame of the prescription). Seen from the reference pose of a moving object they are
+``C(B u0)``; :func:`resample_maps` performs that resampling. Grids follow the fftshift
+convention: voxel index ``N//2`` is the FOV centre.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+__all__ = ["dilate", "upsample_centered", "normalize_maps", "resample_maps", "resample_mask",
+           "extend_maps", "box_average"]
+
+
+def box_average(x: Tensor, size: int, stride: int = 1) -> Tensor:
+    """Box average over the trailing spatial dims of real ``x`` (B, *N), output on a strided
+    grid. Separable: one 1D average per axis (windows clipped at the border)."""
+    nd = x.ndim - 1
+    pool = F.avg_pool3d if nd == 3 else F.avg_pool2d
+    pad = size // 2
+    out = x[:, None]
+    for axis in range(nd):
+        k = [1] * nd
+        s = [1] * nd
+        p = [0] * nd
+        k[axis], s[axis], p[axis] = size, stride, pad
+        out = pool(out, kernel_size=tuple(k), stride=tuple(s), padding=tuple(p), count_include_pad=False)
+    return out[:, 0]
+
+
+def dilate(mask: Tensor, voxels: int) -> Tensor:
+    """Binary dilation of a bool mask (*N) by a box of half-width ``voxels`` (separable)."""
+    if voxels <= 0:
+        return mask
+    nd = mask.ndim
+    pool = F.max_pool3d if nd == 3 else F.max_pool2d
+    out = mask[None, None].float()
+    for axis in range(nd):
+        k, p = [1] * nd, [0] * nd
+        k[axis], p[axis] = 2 * voxels + 1, voxels
+        out = pool(out, kernel_size=tuple(k), stride=1, padding=tuple(p))
+    return out[0, 0] > 0
+
+
+def _as_channels(x: Tensor) -> Tensor:
+    """Complex (B, *N) -> real (2B, *N) (real and imaginary parts interleaved per map)."""
+    return torch.view_as_real(x).movedim(-1, 1).reshape(x.shape[0] * 2, *x.shape[1:])
+
+
+def _from_channels(x: Tensor, dtype: torch.dtype) -> Tensor:
+    B2, *N = x.shape
+    return torch.view_as_complex(x.reshape(B2 // 2, 2, *N).movedim(1, -1).contiguous()).to(dtype)
+
+
+def upsample_centered(x: Tensor, shape: tuple[int, ...]) -> Tensor:
+    """Resample (B, *Nc) from a coarse grid to (B, *shape) spanning the same FOV, with the
+    fftshift convention on both (index ``N//2`` at the centre); linear, border-clamped.
+    Complex input is resampled as real and imaginary parts."""
+    Nc = x.shape[1:]
+    cplx = torch.is_complex(x)
+    src = _as_channels(x) if cplx else x
+    coords = []
+    for n, nc in zip(shape, Nc):
+        i = torch.arange(n, dtype=torch.float64, device=x.device)
+        j = (i - n // 2) * nc / n + nc // 2  # coarse index at the same position
+        coords.append(-1 + 2 * j / max(nc - 1, 1))
+    grid = torch.stack(torch.meshgrid(*coords, indexing="ij")[::-1], dim=-1)[None].float()
+    out = F.grid_sample(src[None].float(), grid, mode="bilinear", padding_mode="border", align_corners=True)[0]
+    return _from_channels(out, x.dtype) if cplx else out
+
+
+def normalize_maps(maps: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Scale maps (..., C, *N) so that ``sum_c |C_c|^2 = 1`` at every voxel (zero outside
+    ``mask`` (*N) and where all coils are zero). Overflow-safe: each voxel is divided by its
+    largest coil magnitude before squaring."""
+    nd = mask.ndim if mask is not None else maps.ndim - 1
+    cdim = maps.ndim - nd - 1
+    peak = maps.abs().amax(cdim, keepdim=True)
+    safe = torch.where(peak > 0, peak, torch.ones_like(peak))
+    scaled = maps / safe
+    norm = torch.sqrt((scaled.abs() ** 2).sum(cdim, keepdim=True))
+    out = torch.where(peak > 0, scaled / torch.where(norm > 0, norm, torch.ones_like(norm)), torch.zeros_like(maps))
+    if mask is not None:
+        out = out * mask.to(out.real.dtype)
+    return out
+
+
+def extend_maps(maps: Tensor, mask: Tensor, voxels: int) -> Tensor:
+    """Extend maps (C, *N) smoothly beyond ``mask`` (*N) by ``voxels`` (normalised convolution).
+
+    Each pass fills the voxels next to the known region with the average of their known
+    neighbours (a 3-voxel box), so maps that are valid only where the object was during
+    calibration can be sampled where it is in another motion state. Returns unit-norm maps
+    on the grown support (zero beyond it)."""
+    known = mask.to(maps.real.dtype)
+    x = _as_channels(maps * known)
+    w = known
+    for _ in range(max(0, int(voxels))):
+        if bool((w > 0).all()):
+            break
+        num = box_average(x, 3)
+        den = box_average(w[None], 3)[0]
+        fill = (w == 0) & (den > 0)
+        x = torch.where(fill[None], num / den.clamp_min(1e-12)[None], x)
+        w = torch.where(fill, torch.ones_like(w), w)
+    return normalize_maps(_from_channels(x, maps.dtype), w > 0)
+
+
+def _sample_grid(motion: Tensor, N: tuple[int, ...], voxel_size_mm: Any, device: torch.device) -> Tensor:
+    """grid_sample coordinates of ``B u0`` for every voxel ``u0`` of the grid, (S, *N, nd)."""
+    nd = len(N)
+    dv = torch.as_tensor(voxel_size_mm, dtype=torch.float64, device=device)
+    Nt = torch.tensor(N, dtype=torch.float64, device=device)
+    idx = torch.meshgrid(*[torch.arange(n, dtype=torch.float64, device=device) for n in N], indexing="ij")
+    u0 = (torch.stack(idx, -1) - torch.floor(Nt / 2)) * dv  # (*N, nd) logical mm
+    B = motion.to(device, torch.float64)
+    u = torch.einsum("sij,...j->s...i", B[:, :nd, :nd], u0) + B[:, None, :nd, nd].reshape(
+        B.shape[0], *([1] * nd), nd)
+    n = u / dv + torch.floor(Nt / 2)
+    norm = -1 + 2 * n / (Nt - 1).clamp_min(1)
+    return norm.flip(-1).float()  # grid_sample's (W, H, D) order
+
+
+def resample_maps(maps: Tensor, motion: Tensor, voxel_size_mm: Any) -> Tensor:
+    """Scanner-fixed maps seen from the reference pose: ``C_ref(u0) = C(B u0)``.
+
+    Parameters
+    ----------
+    maps : Tensor, shape (C, *N)
+        Maps in the scanner-fixed logical frame on the reconstruction grid.
+    motion : Tensor, shape (S, nd+1, nd+1) or (nd+1, nd+1)
+        Logical-frame motion ``B`` of each motion state.
+    voxel_size_mm : array-like (nd,)
+
+    Returns
+    -------
+    Tensor, shape (S, C, *N) (or (C, *N) for a single matrix)
+        Trilinear (bilinear in 2D) resampling; positions that leave the grid get zero maps.
+    """
+    single = motion.ndim == 2
+    B = motion[None] if single else motion
+    C, *N = maps.shape
+    grid = _sample_grid(B, tuple(N), voxel_size_mm, maps.device)
+    S = B.shape[0]
+    re_im = _as_channels(maps).float()[None].expand(S, -1, *N)
+    out = F.grid_sample(re_im, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    out = torch.stack([_from_channels(o, maps.dtype) for o in out])
+    return out[0] if single else out
+
+
+def resample_mask(mask: Tensor, motion: Tensor, voxel_size_mm: Any) -> Tensor:
+    """A scanner-frame support mask (*N) seen from the reference pose: ``M(B u0) > 0.5``
+    for one motion matrix (nd+1, nd+1)."""
+    grid = _sample_grid(motion[None], tuple(mask.shape), voxel_size_mm, mask.device)
+    out = F.grid_sample(mask[None, None].float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    return out[0, 0] > 0.5
