@@ -68,7 +68,7 @@ class ReconOptions:
     coil_mode : str
         How scanner-fixed coil maps enter the model of a moving object (see
         :mod:`mocorecon.coils.motion_model`): ``static``, ``dominant``, ``states`` or ``auto``
-        (``dominant``; see :func:`_auto_coil_mode` for why ``states`` is not picked).
+        (``states`` with as few states as the motion needs; see :func:`_auto_coil_mode`).
     coil_maps_method : str
         ``auto`` (ESPIRiT where a fully sampled calibration region exists, else Walsh),
         ``espirit`` or ``walsh``.
@@ -161,15 +161,17 @@ def _data_scale(y: Tensor) -> float:
 
 
 def _auto_coil_mode(B: Tensor, opt: ReconOptions) -> str:
-    """The coil model ``auto`` uses: ``dominant``.
+    """The coil model ``auto`` uses: ``states``, with as few states as keep every readout
+    within ``state_tolerance_mm`` of its state's pose (one state, at no extra cost, when the
+    motion is small; at most ``max_states``).
 
-    Measured on the validation suite (``mocorecon validate``; README, "Coil model"), the
-    per-state model does not beat one set of maps resampled with the dominant pose on any
-    scenario (the maps are smooth, so the exact model's gain is below the error of
-    resampling maps per state), while it costs a Toeplitz kernel and FFTs per state. So
-    ``auto`` never picks ``states``; it stays available as ``coil_mode: states``.
+    Measured on the validation suite (``mocorecon validate``, README "Coil model"), the
+    per-state model is never worse than one set of maps resampled with the dominant pose, and
+    better for 2D stacks (0.0235 vs 0.0285 vs motion-free) and undersampled data; both are
+    never worse than ``static``. Each extra state costs one Toeplitz kernel and its FFTs per
+    CG iteration; ``coil_mode: dominant`` is the fast alternative.
     """
-    return "dominant"
+    return "states"
 
 
 @dataclass

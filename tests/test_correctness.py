@@ -7,6 +7,7 @@ k-space, the ISMRMRD project's own generator, and files written by others.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import shutil
 import subprocess
@@ -330,3 +331,29 @@ def test_outside_data_with_shipped_defaults(tmp_path) -> None:
     assert np.linalg.norm(support_centroid_mm(M, m.affine) - support_centroid_mm(S, s.affine)) <= 0.75
     assert np.linalg.norm(support_centroid_mm(S, s.affine) - support_centroid_mm(T, truth.affine)) <= 2.0
     assert still.stats["prewhitened"] and moving.stats["motion_correction"]
+
+
+# ----------------------------------------------------------------------------- validate
+
+
+def test_validate_quick_passes(capsys) -> None:
+    """The shipped validation suite, quick version, through the CLI (as CI runs it)."""
+    from mocorecon.cli.main import main
+
+    assert main(["validate", "--quick", "-q"]) == 0
+    out = capsys.readouterr().out
+    assert "5/5 scenarios passed" in out
+    for name in ("moderate", "multislice", "siemens", "scale", "r2_acs"):
+        assert name in out
+
+
+def test_validate_reports_a_missed_threshold(monkeypatch, capsys) -> None:
+    """A scenario that misses its threshold makes validate exit non-zero and says which."""
+    from mocorecon.cli.main import main
+    from mocorecon.pipeline import validate as v
+
+    strict = tuple(dataclasses.replace(s, limits={**s.limits, "scale_rel": 0.0}) if s.name == "scale" else s
+                   for s in v.QUICK)
+    monkeypatch.setattr(v, "QUICK", strict)
+    assert main(["validate", "--quick", "--only", "scale", "-q"]) == 1
+    assert "FAILED: scale_rel" in capsys.readouterr().out

@@ -453,7 +453,7 @@ def _simulate_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def _cmd_simulate(args: argparse.Namespace, progress: Progress) -> int:
-    from ..pipeline.simulate import simulate
+    from ..sim.simulate import simulate
 
     kw: dict[str, Any] = dict(scenario=args.scenario, n_coils=args.coils, motion=args.motion,
                               max_rotation_deg=args.max_rotation, max_translation_mm=args.max_translation,
@@ -531,6 +531,35 @@ def _cmd_info(args: argparse.Namespace, progress: Progress) -> int:
     return 0
 
 
+def _validate_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser("validate", help="run the shipped validation suite",
+                       description="Simulate a fixed matrix of analytic scenarios with the independent simulator, "
+                                   "reconstruct each through the recon path, print a table and exit non-zero "
+                                   "when a scenario misses its threshold.",
+                       epilog="examples:\n  mocorecon validate --quick\n  mocorecon validate --only moderate paper "
+                              "--keep validation/",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="smaller grids and fewer scenarios (under 3 minutes)")
+    p.add_argument("--only", nargs="+", metavar="NAME", help="run only these scenarios")
+    p.add_argument("--keep", type=Path, metavar="DIR", help="keep the data sets and images in DIR")
+    _add_common(p)
+    return p
+
+
+def _cmd_validate(args: argparse.Namespace, progress: Progress) -> int:
+    from ..pipeline.validate import FULL, QUICK, format_table, run_validation
+
+    names = {s.name for s in (QUICK if args.quick else FULL)}
+    unknown = sorted(set(args.only or []) - names)
+    if unknown:
+        raise ConfigError(f"validate --only: unknown scenario {', '.join(unknown)} "
+                          f"(choose from {', '.join(sorted(names))})")
+    rows = run_validation(quick=args.quick, workdir=args.keep, only=args.only,
+                          progress=None if args.quiet else (lambda s: progress.line(s, final=True)))
+    print(format_table(rows))
+    return 0 if all(r.passed for r in rows) else 1
+
+
 # ------------------------------------------------------------------------------------ main
 _COMMANDS: dict[str, tuple[Callable[[Any], argparse.ArgumentParser], Callable[..., int]]] = {
     "recon": (_recon_parser, _cmd_recon),
@@ -538,6 +567,7 @@ _COMMANDS: dict[str, tuple[Callable[[Any], argparse.ArgumentParser], Callable[..
     "simulate": (_simulate_parser, _cmd_simulate),
     "demo": (_demo_parser, _cmd_demo),
     "info": (_info_parser, _cmd_info),
+    "validate": (_validate_parser, _cmd_validate),
 }
 
 

@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from ..motion.states import dominant_state, motion_states, pose_features
-from .resample import dilate, extend_maps, normalize_maps, resample_maps, resample_mask
+from .resample import dilate, extend_maps, normalize_maps, resample_mask, resample_unit_maps
 
 __all__ = ["COIL_MODES", "CoilModel", "reference_maps"]
 
@@ -111,7 +111,7 @@ def reference_maps(maps: Tensor, mask: Tensor, *, mode: str, motion: Tensor | No
     else:
         raise ValueError(f"coil_mode {mode!r}: choose one of static, dominant, states")
     ext = extend_maps(maps, mask, _extension_voxels(poses, cal, dv, radius_mm) + support_dilation)
-    out = normalize_maps(resample_maps(ext, poses, dv), support)
+    out = normalize_maps(resample_unit_maps(ext, poses, dv), support)
     return CoilModel(out, state, mode, info)
 
 

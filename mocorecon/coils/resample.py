@@ -8,6 +8,7 @@ convention: voxel index ``N//2`` is the FOV centre.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -15,7 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = ["dilate", "upsample_centered", "normalize_maps", "resample_maps", "resample_mask",
-           "extend_maps", "box_average"]
+           "resample_unit_maps", "reference_direction", "extend_maps", "box_average"]
 
 
 def box_average(x: Tensor, size: int, stride: int = 1) -> Tensor:
@@ -92,24 +93,36 @@ def normalize_maps(maps: Tensor, mask: Tensor | None = None) -> Tensor:
 
 
 def extend_maps(maps: Tensor, mask: Tensor, voxels: int) -> Tensor:
-    """Extend maps (C, *N) smoothly beyond ``mask`` (*N) by ``voxels`` (normalised convolution).
+    """Extend maps (C, *N) beyond ``mask`` (*N) by ``voxels`` (nearest-neighbour growth).
 
-    Each pass fills the voxels next to the known region with the average of their known
-    neighbours (a 3-voxel box), so maps that are valid only where the object was during
-    calibration can be sampled where it is in another motion state. Returns unit-norm maps
-    on the grown support (zero beyond it)."""
-    known = mask.to(maps.real.dtype)
-    x = _as_channels(maps * known)
-    w = known
+    Each pass gives the unknown voxels next to the known region the value of a known
+    neighbour (axis by axis), so maps that are valid only where the object was during
+    calibration can be sampled where it is in another motion state. Values are copied, never
+    averaged: averaging unit vectors whose common phase varies (near a phase singularity of
+    the reference) would cancel them. Returns the maps on the grown support (zero beyond)."""
+    nd = mask.ndim
+    x = maps * mask.to(maps.real.dtype)
+    known = mask.clone()
     for _ in range(max(0, int(voxels))):
-        if bool((w > 0).all()):
+        if bool(known.all()):
             break
-        num = box_average(x, 3)
-        den = box_average(w[None], 3)[0]
-        fill = (w == 0) & (den > 0)
-        x = torch.where(fill[None], num / den.clamp_min(1e-12)[None], x)
-        w = torch.where(fill, torch.ones_like(w), w)
-    return normalize_maps(_from_channels(x, maps.dtype), w > 0)
+        for axis in range(nd):
+            for step in (1, -1):
+                src = [slice(None)] * nd
+                dst = [slice(None)] * nd
+                if step == 1:
+                    src[axis], dst[axis] = slice(0, -1), slice(1, None)
+                else:
+                    src[axis], dst[axis] = slice(1, None), slice(0, -1)
+                fill = torch.zeros_like(known)
+                fill[tuple(dst)] = known[tuple(src)] & ~known[tuple(dst)]
+                if not bool(fill.any()):
+                    continue
+                shifted = torch.zeros_like(x)
+                shifted[(slice(None), *dst)] = x[(slice(None), *src)]
+                x = torch.where(fill[None], shifted, x)
+                known = known | fill
+    return normalize_maps(x, known)
 
 
 def _sample_grid(motion: Tensor, N: tuple[int, ...], voxel_size_mm: Any, device: torch.device) -> Tensor:
@@ -160,3 +173,78 @@ def resample_mask(mask: Tensor, motion: Tensor, voxel_size_mm: Any) -> Tensor:
     grid = _sample_grid(motion[None], tuple(mask.shape), voxel_size_mm, mask.device)
     out = F.grid_sample(mask[None, None].float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     return out[0, 0] > 0.5
+
+
+def _voxel_coordinates(motion: Tensor, N: tuple[int, ...], voxel_size_mm: Any, device: torch.device) -> Tensor:
+    """Fractional voxel indices of ``B u0`` for every voxel ``u0`` (S, *N, nd)."""
+    nd = len(N)
+    dv = torch.as_tensor(voxel_size_mm, dtype=torch.float64, device=device)
+    half = torch.floor(torch.tensor(N, dtype=torch.float64, device=device) / 2)
+    idx = torch.meshgrid(*[torch.arange(n, dtype=torch.float64, device=device) for n in N], indexing="ij")
+    u0 = (torch.stack(idx, -1) - half) * dv
+    B = motion.to(device, torch.float64)
+    u = torch.einsum("sij,...j->s...i", B[:, :nd, :nd], u0) + B[:, None, :nd, nd].reshape(B.shape[0], *([1] * nd), nd)
+    return u / dv + half
+
+
+def reference_direction(maps: Tensor) -> Tensor:
+    """The maps' first principal component over voxels (C,): a virtual body coil."""
+    flat = maps.reshape(maps.shape[0], -1).to(torch.complex128)
+    _, U = torch.linalg.eigh(flat @ flat.conj().T)
+    return U[:, -1].to(maps.dtype)
+
+
+def resample_unit_maps(maps: Tensor, motion: Tensor, voxel_size_mm: Any, *, chunk: int = 1 << 18) -> Tensor:
+    """Resample unit-norm maps (C, *N) with ``C(B u0)``, interpolating phase-aligned.
+
+    Normalised maps carry a per-voxel common phase (relative to a virtual body coil) that
+    is singular where that coil sees nothing; plain (tri)linear interpolation across such a
+    point cancels the maps to near zero. Here each corner's vector is first aligned in phase
+    with the heaviest corner, then combined with the (tri)linear weights; finally every voxel
+    is given the phase that makes the virtual body coil ``u^H C`` real positive, the same rule
+    for every motion state (so the image's phase factor is consistent across states).
+
+    Parameters
+    ----------
+    maps : Tensor (C, *N), unit norm where nonzero
+    motion : Tensor (S, nd+1, nd+1)
+    voxel_size_mm : array-like (nd,)
+
+    Returns
+    -------
+    Tensor (S, C, *N); positions off the grid get zero maps.
+    """
+    C, *N = maps.shape
+    nd = len(N)
+    dev = maps.device
+    u = reference_direction(maps)
+    Nt = torch.tensor(N, device=dev)
+    flat = maps.reshape(C, -1)
+    strides = torch.tensor([math.prod(N[d + 1:]) for d in range(nd)], device=dev)
+    out = torch.zeros(motion.shape[0], C, math.prod(N), dtype=maps.dtype, device=dev)
+    coords = _voxel_coordinates(motion, tuple(N), voxel_size_mm, dev).reshape(motion.shape[0], -1, nd)
+    for s in range(motion.shape[0]):
+        for v0 in range(0, coords.shape[1], chunk):
+            n = coords[s, v0 : v0 + chunk]  # (V, nd)
+            base = torch.floor(n)
+            frac = (n - base).to(maps.real.dtype)
+            base = base.long()
+            corners = []
+            for bits in range(1 << nd):
+                off = torch.tensor([(bits >> d) & 1 for d in range(nd)], device=dev)
+                idx = base + off
+                w = torch.prod(torch.where(off.bool(), frac, 1 - frac), dim=1)
+                ok = ((idx >= 0) & (idx < Nt)).all(1)
+                lin = (idx.clamp_min(0) * strides).sum(1).clamp(max=flat.shape[1] - 1)
+                vec = flat[:, lin] * ok.to(maps.real.dtype)  # (C, V)
+                corners.append((w * ok.to(w.dtype), vec))
+            wts = torch.stack([w for w, _ in corners])  # (2^nd, V)
+            vecs = torch.stack([v for _, v in corners])  # (2^nd, C, V)
+            ref = vecs[wts.argmax(0), :, torch.arange(vecs.shape[2], device=dev)].T  # (C, V)
+            inner = (vecs * ref.conj()[None]).sum(1)  # (2^nd, V)
+            align = torch.where(inner.abs() > 0, inner.conj() / inner.abs().clamp_min(1e-30), torch.ones_like(inner))
+            out[s, :, v0 : v0 + chunk] = (vecs * (wts * align)[:, None, :]).sum(0)
+    out = out.reshape(motion.shape[0], C, *N)
+    b = torch.einsum("c,sc...->s...", u.conj(), out)
+    phase = torch.where(b.abs() > 0, b / b.abs().clamp_min(1e-30), torch.ones_like(b))
+    return out * phase.conj()[:, None]

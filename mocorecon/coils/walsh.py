@@ -50,7 +50,7 @@ def walsh_maps(coil_images: Tensor, *, kernel_size: int | None = None, stride: i
     Returns
     -------
     Tensor, shape (C, *N), complex
-        Maps with ``sum_c |C_c|^2 = 1`` inside the mask, phase relative to the strongest coil.
+        Maps with ``sum_c |C_c|^2 = 1`` inside the mask, phase relative to a virtual body coil.
     """
     C, *N = coil_images.shape
     cdtype = coil_images.dtype
@@ -73,8 +73,14 @@ def walsh_maps(coil_images: Tensor, *, kernel_size: int | None = None, stride: i
     for _ in range(power_iterations):
         v = (Rc * v[:, None, :]).sum(-1)  # batched 'vij,vj->vi' without tiny-matrix bmm
         v = v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(1e-30)
-    ref = (imgs.abs() ** 2).reshape(C, -1).sum(1).argmax()
-    phase = v[:, ref] / v[:, ref].abs().clamp_min(1e-30)
+    # Phase relative to a virtual body coil (the first principal component of the images):
+    # smooth everywhere, unlike one physical coil's phase, which is singular where that coil
+    # sees nothing (and then breaks interpolation and resampling of the maps).
+    flat_imgs = imgs.reshape(C, -1)
+    _, U = torch.linalg.eigh((flat_imgs @ flat_imgs.conj().T).to(torch.complex128))
+    u = U[:, -1].to(v.dtype)
+    ref = (v * u.conj()[None, :]).sum(-1)
+    phase = torch.where(ref.abs() > 0, ref / ref.abs().clamp_min(1e-30), torch.ones_like(ref))
     v = (v * phase.conj()[:, None]).T.reshape(C, *Nc)
     # Back to the fine grid: coarse index j sits at fine index j * stride.
     fine = [torch.arange(n, dtype=torch.float32, device=imgs.device) for n in N]

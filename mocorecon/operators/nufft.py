@@ -84,12 +84,17 @@ class _Plans:
         self.dtype = dtype
         self._plans: dict[tuple[int, int], Any] = {}
 
+    def plan_options(self, nufft_type: int, n_trans: int) -> dict[str, Any]:
+        """Extra ``Plan`` options for one plan (subclasses may refine them)."""
+        return dict(self.opts)
+
     def plan(self, nufft_type: int, n_trans: int) -> Any:
         key = (nufft_type, n_trans)
         if key not in self._plans:
             p = self.lib.Plan(nufft_type, self.im_size, n_trans=n_trans, eps=self.eps,
                               isign=-1 if nufft_type == 2 else 1,
-                              dtype="complex128" if self.dtype == torch.complex128 else "complex64", **self.opts)
+                              dtype="complex128" if self.dtype == torch.complex128 else "complex64",
+                              **self.plan_options(nufft_type, n_trans))
             p.setpts(*self.points)
             self._plans[key] = p
         return self._plans[key]
@@ -109,6 +114,20 @@ class _FinufftPlans(_Plans):
         # Threads cost more than they bring on tiny problems (milliseconds per call).
         small = len(self.points[0]) * math.prod(im_size) < 2e6
         self.opts = {"nthreads": 1} if small else {}
+
+    def plan_options(self, nufft_type: int, n_trans: int) -> dict[str, Any]:
+        """Deterministic spreading: finufft's multithreaded type-1 spreading adds the threads'
+        subgrids in the order they finish, so the last bits of the output change from run to
+        run. A batch of transforms is spread one transform per thread (``spread_thread=2``),
+        a single transform on one thread. Interpolation (type 2) is deterministic anyway.
+        Measured: about 5% of a 40^3 motion-corrected recon (README, "Determinism")."""
+        opts = dict(self.opts)
+        if nufft_type == 1:
+            if n_trans == 1:
+                opts["nthreads"] = 1
+            else:
+                opts["spread_thread"] = 2
+        return opts
 
     def type2(self, x: Tensor) -> Tensor:
         """(B, *im_size) -> (B, K), on the CPU through numpy."""
