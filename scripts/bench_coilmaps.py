@@ -118,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
             t_bart, m_bart = got
             both = (np.abs(m_ours).sum(0) > 0) & (np.abs(m_bart).sum(0) > 0)
             agree = float(np.abs((np.conj(m_ours) * m_bart).sum(0))[both].mean())
-            print(f"{Path(f).name:<28} {shape:<22} {t_ours:>11.2f} {t_bart:>8.2f} {t_ours / t_bart:>7.3f} {agree:>6.3f}")
+            print(f"{Path(f).name:<28} {shape:<22} {t_ours:>11.2f} {t_bart:>8.2f} {t_ours / t_bart:>7.3f} "
+                  f"{agree:>6.3f}")
     return 0
 
 
