@@ -8,10 +8,9 @@ from __future__ import annotations
 
 from typing import Any
 
+from ._version import __version__
 from .geometry import Transform, slice_matrix
 from .motion import interpolate_poses
-
-__version__ = "0.1.0"
 
 __all__ = ["Transform", "interpolate_poses", "slice_matrix", "load_config", "reconstruct",
            "__version__"]

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from mocorecon.cli.main import main
-from mocorecon.pipeline.simulate import simulate
+from mocorecon.sim.simulate import simulate
 
 REPO = Path(__file__).resolve().parents[1]
 

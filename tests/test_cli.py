@@ -13,7 +13,7 @@ import pytest
 from mocorecon.cli.main import main
 from mocorecon.io.nifti import read_nifti
 from mocorecon.metrics import nrmse
-from mocorecon.pipeline.simulate import simulate
+from mocorecon.sim.simulate import simulate
 
 
 @pytest.fixture(scope="module")

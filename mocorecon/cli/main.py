@@ -24,8 +24,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from .. import __version__
+from .._version import __version__
 from ..errors import ConfigError, MocoreconError
+from ..options import BACKENDS, COIL_MODES, DEVICES, KSPACE_SIGNS, TRACKING_FORMATS
 from ..signals import Interrupted, exit_code_for, ignored_signals, signals_as_exceptions
 
 log = logging.getLogger("mocorecon")
@@ -86,7 +87,7 @@ def _recon_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("config", nargs="?", type=Path, help="YAML config (optional)")
     p.add_argument("--kspace", help="ISMRMRD HDF5 file")
     p.add_argument("--tracking", help="motion log")
-    p.add_argument("--tracking-format", choices=["auto", "csv", "xpace", "matrices"])
+    p.add_argument("--tracking-format", choices=TRACKING_FORMATS)
     p.add_argument("--cross-calibration", help="4x4 patient_from_device text matrix, or 'identity' (required "
                    "for csv and matrices logs)")
     p.add_argument("--clock-offset", type=float, help="log time + offset = scanner time (s)")
@@ -96,11 +97,11 @@ def _recon_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-motion-correction", action="store_true", help="ignore the motion log")
     p.add_argument("--iterations", type=int, help="CG iterations")
     p.add_argument("--lambda", dest="lambda_", type=float, help="relative Tikhonov weight")
-    p.add_argument("--device", choices=["cpu", "cuda", "auto"])
-    p.add_argument("--backend", choices=["auto", "finufft", "cufinufft", "torchkbnufft"])
-    p.add_argument("--coil-mode", choices=["auto", "static", "dominant", "states"])
+    p.add_argument("--device", choices=DEVICES)
+    p.add_argument("--backend", choices=BACKENDS)
+    p.add_argument("--coil-mode", choices=COIL_MODES)
     p.add_argument("--coil-maps", help="coil maps (.npy or NIfTI)")
-    p.add_argument("--kspace-sign", choices=["auto", "ismrmrd", "conjugate"])
+    p.add_argument("--kspace-sign", choices=KSPACE_SIGNS)
     p.add_argument("--complex", action="store_true", help="write complex64 instead of magnitude")
     p.add_argument("--clamp", action="store_true", help="clamp readouts outside the log to its end poses")
     p.add_argument("--motion-plot", help="write a PNG of the motion parameters")
@@ -473,7 +474,7 @@ def _demo_parser(sub: Any) -> argparse.ArgumentParser:
                                    "corrected, print NRMSE/SSIM against the truth and write a comparison PNG.")
     p.add_argument("outdir", nargs="?", type=Path, default=Path("mocorecon_demo"))
     p.add_argument("--iterations", type=int, default=15)
-    p.add_argument("--device", choices=["cpu", "cuda", "auto"], default="cpu")
+    p.add_argument("--device", choices=DEVICES, default="cpu")
     p.add_argument("--scenario", choices=["default", "paper"], default="default")
     _add_common(p)
     return p

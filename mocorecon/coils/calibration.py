@@ -27,6 +27,7 @@ import torch
 from torch import Tensor
 
 from ..operators.nufft import NUFFT
+from ..options import COIL_MAP_METHODS
 from .espirit import espirit_maps
 from .resample import dilate, normalize_maps, upsample_centered
 from .walsh import object_mask, walsh_maps
@@ -34,7 +35,6 @@ from .walsh import object_mask, walsh_maps
 __all__ = ["CoilMapEstimate", "COIL_MAP_METHODS", "estimate_coil_maps", "calibration_region",
            "fully_sampled_box", "lowres_coil_images"]
 
-COIL_MAP_METHODS = ("auto", "espirit", "walsh")
 
 
 @dataclass

@@ -30,11 +30,11 @@ import torch
 from torch import Tensor
 
 from ..motion.states import dominant_state, motion_states, pose_features
+from ..options import COIL_MODES
 from .resample import dilate, extend_maps, normalize_maps, resample_mask, resample_unit_maps
 
 __all__ = ["COIL_MODES", "CoilModel", "reference_maps"]
 
-COIL_MODES = ("auto", "static", "dominant", "states")
 
 
 @dataclass

@@ -2,8 +2,8 @@
 
 Frames (DESIGN section 3): maps estimated from data are fixed to the scanner (the logical
 frame of the prescription). Seen from the reference pose of a moving object they are
-``C(B u0)``; :func:`resample_maps` performs that resampling. Grids follow the fftshift
-convention: voxel index ``N//2`` is the FOV centre.
+``C(B u0)``; :func:`resample_maps` performs that resampling. Voxel positions come from
+:mod:`mocorecon.geometry.grid` (index ``N//2`` is the FOV centre).
 """
 
 from __future__ import annotations
@@ -14,6 +14,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+from ..geometry.grid import voxel_coordinates, voxel_index
 
 __all__ = ["dilate", "upsample_centered", "normalize_maps", "resample_maps", "resample_mask",
            "resample_unit_maps", "reference_direction", "extend_maps", "box_average"]
@@ -127,15 +129,8 @@ def extend_maps(maps: Tensor, mask: Tensor, voxels: int) -> Tensor:
 
 def _sample_grid(motion: Tensor, N: tuple[int, ...], voxel_size_mm: Any, device: torch.device) -> Tensor:
     """grid_sample coordinates of ``B u0`` for every voxel ``u0`` of the grid, (S, *N, nd)."""
-    nd = len(N)
-    dv = torch.as_tensor(voxel_size_mm, dtype=torch.float64, device=device)
+    n = _voxel_coordinates(motion, N, voxel_size_mm, device)
     Nt = torch.tensor(N, dtype=torch.float64, device=device)
-    idx = torch.meshgrid(*[torch.arange(n, dtype=torch.float64, device=device) for n in N], indexing="ij")
-    u0 = (torch.stack(idx, -1) - torch.floor(Nt / 2)) * dv  # (*N, nd) logical mm
-    B = motion.to(device, torch.float64)
-    u = torch.einsum("sij,...j->s...i", B[:, :nd, :nd], u0) + B[:, None, :nd, nd].reshape(
-        B.shape[0], *([1] * nd), nd)
-    n = u / dv + torch.floor(Nt / 2)
     norm = -1 + 2 * n / (Nt - 1).clamp_min(1)
     return norm.flip(-1).float()  # grid_sample's (W, H, D) order
 
@@ -178,13 +173,10 @@ def resample_mask(mask: Tensor, motion: Tensor, voxel_size_mm: Any) -> Tensor:
 def _voxel_coordinates(motion: Tensor, N: tuple[int, ...], voxel_size_mm: Any, device: torch.device) -> Tensor:
     """Fractional voxel indices of ``B u0`` for every voxel ``u0`` (S, *N, nd)."""
     nd = len(N)
-    dv = torch.as_tensor(voxel_size_mm, dtype=torch.float64, device=device)
-    half = torch.floor(torch.tensor(N, dtype=torch.float64, device=device) / 2)
-    idx = torch.meshgrid(*[torch.arange(n, dtype=torch.float64, device=device) for n in N], indexing="ij")
-    u0 = (torch.stack(idx, -1) - half) * dv
+    u0 = voxel_coordinates(N, voxel_size_mm, device=device)  # (*N, nd) logical mm
     B = motion.to(device, torch.float64)
     u = torch.einsum("sij,...j->s...i", B[:, :nd, :nd], u0) + B[:, None, :nd, nd].reshape(B.shape[0], *([1] * nd), nd)
-    return u / dv + half
+    return voxel_index(u, N, voxel_size_mm)
 
 
 def reference_direction(maps: Tensor) -> Tensor:

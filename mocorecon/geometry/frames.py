@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -27,6 +28,9 @@ from ..errors import InputError
 from .transforms import Transform
 
 __all__ = [
+    "PATIENT_POSITION_DEVICE",
+    "magnet_cross_calibration",
+    "patient_to_logical_motion",
     "slice_matrix",
     "logical_cross_calibration",
     "device_motion",
@@ -128,6 +132,36 @@ def logical_motion(Y: TransformLike, A_dev: TransformLike) -> TransformLike:
     """
     Yt = _to_transform(Y)
     return _wrap(Yt @ _to_transform(A_dev) @ Yt.inverse(), Y, A_dev)
+
+
+def patient_to_logical_motion(S0: TransformLike, A: TransformLike) -> TransformLike:
+    """``B = S0 A S0^-1``: patient-frame motion ``A`` (..., 4, 4) in the logical frame of the
+    slice matrix ``S0`` (paper Eq. 5, written with ``A = X A_dev X^-1``)."""
+    St = _to_transform(S0)
+    return _wrap(St @ _to_transform(A) @ St.inverse(), S0, A)
+
+
+#: ``device_from_patient`` of the magnet's own frame for each patient position (HFS, HFP, FFS
+#: from twixtools, DESIGN section 2; FFP is their product, not checked against data). Each is
+#: its own inverse, so it is also ``patient_from_device``: the default cross-calibration of
+#: logs in scanner (magnet) coordinates, such as XPACE's.
+PATIENT_POSITION_DEVICE: dict[str, np.ndarray] = {
+    "HFS": np.diag([1.0, -1.0, -1.0, 1.0]),
+    "HFP": np.diag([-1.0, 1.0, -1.0, 1.0]),
+    "FFS": np.diag([-1.0, -1.0, 1.0, 1.0]),
+    "FFP": np.diag([1.0, 1.0, 1.0, 1.0]),
+}
+
+
+def magnet_cross_calibration(patient_position: str) -> np.ndarray:
+    """``patient_from_device`` (4, 4) of a log in magnet coordinates for a patient position.
+
+    Raises
+    ------
+    KeyError
+        For positions without a known transform (see :data:`PATIENT_POSITION_DEVICE`).
+    """
+    return PATIENT_POSITION_DEVICE[patient_position.upper()].copy()
 
 
 @dataclass(frozen=True)

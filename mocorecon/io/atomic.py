@@ -34,8 +34,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from mocorecon.errors import InputError
-from mocorecon.signals import held_signals
+from ..errors import InputError
+from ..signals import held_signals
 
 __all__ = ["AtomicGroup", "atomic_output", "json_dumps", "to_jsonable", "write_json_atomic", "write_text_atomic",
            "temporary_name_pattern", "write_target"]

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .. import __version__
+from .._version import __version__
 from ..errors import ConfigError, InputError
 from .atomic import AtomicGroup, json_dumps, temporary_name_pattern, to_jsonable, write_target
 from .nifti import nifti_image, save_nifti, sidecar_path

@@ -15,9 +15,9 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from mocorecon.errors import InputError
-from mocorecon.io.atomic import atomic_output
-from mocorecon.io.nifti import to_numpy
+from ..errors import InputError
+from ..geometry.grid import to_numpy
+from .atomic import atomic_output
 
 __all__ = ["motion_plot_figure", "save_png", "write_comparison_png", "write_motion_plot"]
 

@@ -56,6 +56,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from ..options import TRACKING_FORMATS as _ALL_FORMATS
 from .atomic import write_text_atomic
 
 __all__ = [
@@ -76,7 +77,9 @@ PathLike = str | os.PathLike
 CSV_HEADER = ("time", "tx", "ty", "tz", "qw", "qx", "qy", "qz")
 """Column names of the csv tracking format, in order."""
 
-TRACKING_FORMATS = ("csv", "matrices", "xpace")
+
+#: Concrete formats (``auto`` detects one of them).
+TRACKING_FORMATS = tuple(f for f in _ALL_FORMATS if f != "auto")
 """Tracking-log formats :func:`read_tracking` reads (besides ``"auto"``)."""
 
 XPACE_MAGIC = "# libXPACE log file"

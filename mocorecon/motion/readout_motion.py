@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 
 from ..errors import InputError
+from ..geometry.frames import device_motion, patient_motion
 from ..geometry.rotations import matrix_to_euler_xyz, rotation_angle
 from ..geometry.transforms import Transform
 from .interpolation import interpolate_poses
@@ -96,10 +97,9 @@ def readout_motion(readout_times_s: Any, log_times_s: Any, log_poses: Any, cross
         P_q = interpolate_poses(t_log, P, query, out_of_range=out_of_range)  # type: ignore[arg-type]
     except InputError as exc:
         raise InputError(f"{source}: {exc}") from None
-    P_ref, P_r = P_q[0], P_q[1:]
-    A_dev = P_r @ P_ref.inverse()
+    A_dev = device_motion(P_q[1:], P_q[0])
     X = Transform.from_matrix(torch.as_tensor(np.asarray(cross_calibration, dtype=np.float64)))
-    A = X @ A_dev @ X.inverse()
+    A = patient_motion(X, A_dev)
     return ReadoutMotion(device=A_dev.matrix, patient=A.matrix, t_ref_s=t_ref, log_span_s=(lo, hi))
 
 

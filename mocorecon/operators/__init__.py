@@ -2,9 +2,9 @@
 
 from .base import AdjointOperator, ComposedOperator, LinearOperator
 from .cartesian import CartesianSenseOp, fftc, ifftc
-from .coils import PhaseOp, SensitivityOp
 from .encoding import EncodingOperator
 from .nufft import NUFFT, available_backends, resolve_backend
+from .sensitivity import PhaseOp, SensitivityOp
 from .toeplitz import ToeplitzNormal, toeplitz_kernel
 
 __all__ = [

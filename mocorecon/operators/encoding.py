@@ -14,8 +14,8 @@ import torch
 from torch import Tensor
 
 from .base import LinearOperator
-from .coils import PhaseOp
 from .nufft import NUFFT
+from .sensitivity import PhaseOp
 from .toeplitz import ToeplitzNormal, toeplitz_kernel
 
 __all__ = ["EncodingOperator"]

@@ -28,7 +28,7 @@ from .base import LinearOperator
 
 __all__ = ["NUFFT", "available_backends", "resolve_backend", "BACKENDS"]
 
-BACKENDS = ("auto", "finufft", "cufinufft", "torchkbnufft")
+from ..options import BACKENDS
 
 
 def _has(module: str) -> bool:

@@ -26,6 +26,7 @@ from typing import Any
 import yaml
 
 from ..errors import ConfigError
+from ..options import CHOICES
 
 __all__ = ["ReconConfig", "load_config", "load_batch", "config_from_dict", "BatchJob", "CONFIG_KEYS",
            "parse_override", "read_yaml", "MAX_CONFIG_BYTES", "MAX_OVERRIDE_BYTES"]
@@ -35,16 +36,7 @@ MAX_CONFIG_BYTES = 1 << 20
 #: Largest ``--set key=value`` text (bytes).
 MAX_OVERRIDE_BYTES = 1 << 16
 
-_CHOICES: dict[str, tuple[str, ...]] = {
-    "tracking_format": ("auto", "csv", "xpace", "matrices"),
-    "out_of_range": ("error", "clamp"),
-    "backend": ("auto", "finufft", "cufinufft", "torchkbnufft"),
-    "device": ("auto", "cpu", "cuda"),
-    "coil_mode": ("auto", "static", "dominant", "states"),
-    "coil_maps_method": ("auto", "espirit", "walsh"),
-    "coil_maps_frame": ("scanner", "reference"),
-    "kspace_sign": ("auto", "ismrmrd", "conjugate"),
-}
+_CHOICES = CHOICES
 
 
 @dataclass

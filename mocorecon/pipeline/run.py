@@ -30,12 +30,17 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .. import __version__
+from .._version import __version__
 from ..errors import ConfigError, InputError
-from ..geometry.frames import slice_matrix
-from ..geometry.transforms import Transform
+from ..geometry.frames import (
+    PATIENT_POSITION_DEVICE,
+    magnet_cross_calibration,
+    patient_to_logical_motion,
+    slice_matrix,
+)
+from ..geometry.grid import affine_lps, affine_ras, centre_crop, centre_pad, stack_affine
 from ..io.ismrmrd import read_ismrmrd
-from ..io.nifti import affine_lps, affine_ras, read_nifti, stack_affine
+from ..io.nifti import read_nifti
 from ..io.outputs import OutputPlan, group_path, plan_outputs, write_outputs
 from ..io.rawdata import RawData
 from ..io.tracking import read_cross_calibration, read_tracking
@@ -44,20 +49,9 @@ from ..motion.readout_motion import inplane_motion, motion_parameters, motion_su
 from ..reconstruction import ReconOptions, reconstruct_samples
 from .config import ReconConfig, config_from_dict, load_config
 
-__all__ = ["reconstruct", "Reconstruction", "cross_calibration_for", "PATIENT_POSITION_DEVICE"]
+__all__ = ["reconstruct", "Reconstruction", "cross_calibration_for"]
 
 log = logging.getLogger("mocorecon")
-
-#: ``device_from_patient`` of the magnet's own frame for each patient position (HFS, HFP, FFS
-#: from twixtools; FFP is their product, not checked against data); each is its own inverse,
-#: so it is also ``patient_from_device``.
-PATIENT_POSITION_DEVICE = {
-    "HFS": np.diag([1.0, -1.0, -1.0, 1.0]),
-    "HFP": np.diag([-1.0, 1.0, -1.0, 1.0]),
-    "FFS": np.diag([-1.0, -1.0, 1.0, 1.0]),
-    "FFP": np.diag([1.0, 1.0, 1.0, 1.0]),
-}
-
 
 @dataclass
 class Reconstruction:
@@ -108,7 +102,7 @@ def cross_calibration_for(cfg: ReconConfig, raw: RawData | None, fmt: str,
             raise ConfigError(f"{cfg.source}: key 'cross_calibration': XPACE logs are in scanner "
                               f"coordinates and the patient position {pos or '(none)'!r} is not one of "
                               f"{', '.join(PATIENT_POSITION_DEVICE)}; give cross_calibration explicitly")
-        X = PATIENT_POSITION_DEVICE[pos].copy()
+        X = magnet_cross_calibration(pos)
         msg = (f"{cfg.tracking}: no cross_calibration given; using the XPACE default for patient position "
                f"{pos}, patient_from_device = diag({', '.join(f'{v:g}' for v in np.diag(X)[:3])}) (set "
                "cross_calibration to your site's calibration to override)")
@@ -304,26 +298,6 @@ def _grid(raw: RawData, nd: int) -> tuple[tuple[int, ...], tuple[float, ...], tu
     return tuple(grid), tuple(dv), tuple(rm)
 
 
-def _crop(img: Tensor, grid: tuple[int, ...], matrix: tuple[int, ...]) -> Tensor:
-    idx = tuple(slice(g // 2 - n // 2, g // 2 - n // 2 + n) for g, n in zip(grid, matrix))
-    return img[idx]
-
-
-def _pad_maps(maps: np.ndarray, grid: tuple[int, ...]) -> Tensor:
-    """User maps on the recon matrix, edge-padded to the solve grid."""
-    m = torch.from_numpy(maps)
-    shape = m.shape[1:]
-    if tuple(shape) == tuple(grid):
-        return m
-    pads: list[int] = []
-    for g, n in reversed(list(zip(grid, shape))):
-        before = g // 2 - n // 2
-        pads += [before, g - n - before]
-    re = torch.nn.functional.pad(m.real[None], pads, mode="replicate")[0]
-    im = torch.nn.functional.pad(m.imag[None], pads, mode="replicate")[0]
-    return torch.complex(re, im)
-
-
 def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *, write: bool = False,
                 progress: Callable[[str, int, int, float], None] | None = None) -> Reconstruction:
     """Reconstruct a dataset described by a validated config.
@@ -413,7 +387,8 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
     done = 0
     for s in slices:
         calibration = _calibration(raw, whiten, s, nd)
-        maps_s = None if maps_user is None else _pad_maps(maps_user[..., s] if nd == 2 else maps_user, grid)
+        maps_s = None if maps_user is None else centre_pad(
+            torch.from_numpy(maps_user[..., s] if nd == 2 else maps_user), grid)
         for vk in vol_keys:
             sel = (counters == np.array(vk)).all(axis=1)
             if s is not None:
@@ -425,8 +400,7 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
             cal_s = calibration
             if motion is not None:
                 S = S0[s]
-                S_inv = Transform.from_matrix(S).inverse().matrix
-                B4 = S[None] @ motion.patient[rows] @ S_inv[None]
+                B4 = patient_to_logical_motion(S, motion.patient[rows])
                 if nd == 2:
                     B, tp = inplane_motion(B4)
                     for key in through:
@@ -434,7 +408,7 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
                 else:
                     B = B4
                 if calibration is not None and motion_cal is not None:
-                    Bc = S[None] @ motion_cal.patient[calibration[2]] @ S_inv[None]
+                    Bc = patient_to_logical_motion(S, motion_cal.patient[calibration[2]])
                     cal_s = (calibration[0], calibration[1], inplane_motion(Bc)[0] if nd == 2 else Bc)
             if cal_s is not None:
                 cal_s = cal_s if len(cal_s) == 3 and motion is not None else cal_s[:2]
@@ -461,7 +435,7 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
             if progress is not None and res.stats["iterations"] < cfg.iterations:  # converged early
                 progress(label, res.stats["iterations"], res.stats["iterations"], res.stats["residuals"][-1])
             missing = int((~acquired[rows]).sum())
-            img = _crop(res.image.cpu(), grid, matrix)
+            img = centre_crop(res.image.cpu(), matrix)
             if whiten is not None:  # SNR units: the image no longer depends on the file's scale
                 img = (img.to(torch.complex128) / noise_rms).to(img.dtype)
             # complex output follows the file's own convention (conjugated back, DESIGN section 4)
