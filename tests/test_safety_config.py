@@ -15,7 +15,7 @@ from safety_helpers import make_dataset, one_line_error, run_cli
 from mocorecon import load_config
 from mocorecon.errors import ConfigError
 from mocorecon.pipeline.config import parse_override
-from mocorecon.pipeline.simulate import simulate
+from mocorecon.sim.simulate import simulate
 
 
 @pytest.fixture(scope="module")
