@@ -42,7 +42,6 @@ from .coils.motion_model import COIL_MODES, reference_maps
 from .coils.resample import normalize_maps
 from .errors import ConfigError, InputError
 from .kspace.augmented import augment_kspace, grid_box_mask, to_rad_per_voxel
-from .motion.states import motion_states
 from .operators.cartesian import CartesianSenseOp, grid_samples
 from .operators.encoding import EncodingOperator
 from .operators.nufft import resolve_backend
@@ -377,25 +376,12 @@ def reconstruct_samples(
         maps = maps_scanner[None]
         state_index = None
         mode_used = "no-motion" if B is None else "as-given"
-    elif normalize:
+    else:
         model = reference_maps(maps_scanner, support, mode=mode, motion=B, calibration_pose=cal_pose,
                                voxel_size_mm=dv, max_states=opt.max_states, tolerance_mm=opt.state_tolerance_mm,
-                               radius_mm=opt.state_radius_mm)
+                               radius_mm=opt.state_radius_mm, physical=not normalize)
         maps, state_index, mode_used = model.maps, model.state, model.mode
         map_info.update(model.info)
-    else:  # user maps in the scanner frame: resample, keep their scale
-        from .coils.resample import resample_maps
-        from .motion.states import dominant_state
-
-        if mode == "static":
-            maps, state_index = maps_scanner[None], None
-        elif mode == "dominant":
-            maps, state_index = resample_maps(maps_scanner, dominant_state(B)[1][None], dv), None
-        else:
-            st = motion_states(B, max_states=opt.max_states, tolerance_mm=opt.state_tolerance_mm,
-                               radius_mm=opt.state_radius_mm)
-            maps, state_index = resample_maps(maps_scanner, st.motion, dv), st.index
-        mode_used = mode
     if W is not None and coil_maps is None:  # estimated maps see the data's coil mixing
         maps = torch.einsum("ij,sj...->si...", W, maps)
     state = torch.zeros(K, dtype=torch.long, device=dev) if state_index is None \

@@ -31,7 +31,7 @@ from torch import Tensor
 
 from ..motion.states import dominant_state, motion_states, pose_features
 from ..options import COIL_MODES
-from .resample import dilate, extend_maps, normalize_maps, resample_mask, resample_unit_maps
+from .resample import dilate, extend_maps, normalize_maps, resample_maps, resample_mask, resample_unit_maps
 
 __all__ = ["COIL_MODES", "CoilModel", "reference_maps"]
 
@@ -67,7 +67,8 @@ def _displacement_mm(B: Tensor, ref: Tensor, radius_mm: float) -> Tensor:
 
 def reference_maps(maps: Tensor, mask: Tensor, *, mode: str, motion: Tensor | None,
                    calibration_pose: Tensor | None, voxel_size_mm: Any, max_states: int = 4,
-                   tolerance_mm: float = 2.0, radius_mm: float = 60.0, support_dilation: int = 2) -> CoilModel:
+                   tolerance_mm: float = 2.0, radius_mm: float = 60.0, support_dilation: int = 2,
+                   physical: bool = False) -> CoilModel:
     """Maps of every motion state, in the reference frame.
 
     Parameters
@@ -84,6 +85,9 @@ def reference_maps(maps: Tensor, mask: Tensor, *, mode: str, motion: Tensor | No
     voxel_size_mm : array-like (nd,)
     max_states, tolerance_mm, radius_mm
         Motion-state binning (see :func:`mocorecon.motion.states.motion_states`).
+    physical : bool
+        The maps are physical sensitivities at their own scale (user maps): they are
+        resampled linearly and kept as they are (no extension, support or normalisation).
 
     Returns
     -------
@@ -91,6 +95,9 @@ def reference_maps(maps: Tensor, mask: Tensor, *, mode: str, motion: Tensor | No
     """
     nd = maps.ndim - 1
     dv = torch.as_tensor(voxel_size_mm, dtype=torch.float64)
+    if physical:
+        return _physical_maps(maps, mode=mode, motion=motion, dv=dv, max_states=max_states,
+                              tolerance_mm=tolerance_mm, radius_mm=radius_mm)
     eye = torch.eye(nd + 1, dtype=torch.float64, device=maps.device)
     cal = eye if calibration_pose is None else calibration_pose.to(maps.device, torch.float64)
     support = mask if calibration_pose is None else resample_mask(mask, cal, dv)
@@ -113,6 +120,20 @@ def reference_maps(maps: Tensor, mask: Tensor, *, mode: str, motion: Tensor | No
     ext = extend_maps(maps, mask, _extension_voxels(poses, cal, dv, radius_mm) + support_dilation)
     out = normalize_maps(resample_unit_maps(ext, poses, dv), support)
     return CoilModel(out, state, mode, info)
+
+
+def _physical_maps(maps: Tensor, *, mode: str, motion: Tensor | None, dv: Tensor, max_states: int,
+                   tolerance_mm: float, radius_mm: float) -> CoilModel:
+    """User maps (smooth, at their own scale): linear resampling, nothing else."""
+    if motion is None or mode == "static":
+        return CoilModel(maps[None], None, "static" if motion is not None else "no-motion")
+    B = motion.to(maps.device, torch.float64)
+    if mode == "dominant":
+        r, Bd = dominant_state(B, radius_mm=radius_mm)
+        return CoilModel(resample_maps(maps, Bd[None], dv), None, "dominant", {"dominant_readout": r})
+    st = motion_states(B, max_states=max_states, tolerance_mm=tolerance_mm, radius_mm=radius_mm)
+    return CoilModel(resample_maps(maps, st.motion, dv), st.index, "states",
+                     {"state_counts": st.counts.tolist(), "state_spread_mm": st.spread_mm})
 
 
 def _extension_voxels(poses: Tensor, cal: Tensor, dv: Tensor, radius_mm: float) -> int:
