@@ -41,4 +41,5 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "coil_maps_method": COIL_MAP_METHODS,
     "coil_maps_frame": COIL_MAPS_FRAMES,
     "kspace_sign": KSPACE_SIGNS,
+    "trajectory_units": TRAJECTORY_UNITS,
 }

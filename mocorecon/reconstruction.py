@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .coils.calibration import COIL_MAP_METHODS, calibration_pose, estimate_coil_maps
+from .coils.calibration import COIL_MAP_METHODS, _on_grid_fraction, calibration_pose, estimate_coil_maps, pipe_menon_dcf
 from .coils.motion_model import COIL_MODES, reference_maps
 from .coils.resample import normalize_maps
 from .errors import ConfigError, InputError
@@ -77,6 +77,12 @@ class ReconOptions:
         Use the Toeplitz normal operator (else a NUFFT pair per iteration).
     calibration_size : int
         Width (in recon k-space lines) of the central region used to estimate coil maps.
+    density_compensation : str
+        ``auto`` (Pipe-Menon weights for non-Cartesian trajectories, none for Cartesian data,
+        rotated or not), ``none`` or ``pipe_menon``: the weighted least-squares problem
+        ``E^H W E x = E^H W y`` converges in a few CG iterations where the plain one needs
+        hundreds (the centre of radial k-space is sampled hundreds of times more densely
+        than its edge).
     device : str
         ``cpu``, ``cuda`` or ``auto``.
     dtype : torch.dtype
@@ -94,6 +100,7 @@ class ReconOptions:
     state_radius_mm: float = 60.0
     toeplitz: bool = True
     calibration_size: int = 24
+    density_compensation: str = "auto"
     device: str = "cpu"
     dtype: torch.dtype = torch.complex64
 
@@ -113,6 +120,8 @@ class ReconOptions:
             raise ConfigError(f"max_states must be >= 1, got {self.max_states}")
         if self.calibration_size < 2:
             raise ConfigError(f"calibration_size must be >= 2, got {self.calibration_size}")
+        if self.density_compensation not in ("auto", "none", "pipe_menon"):
+            raise ConfigError(f"density_compensation {self.density_compensation!r}: choose auto, none or pipe_menon")
 
 
 @dataclass
@@ -391,7 +400,14 @@ def reconstruct_samples(
 
     # ---- operator, right-hand side, normal operator, lambda ------------------------------
     t2 = time.perf_counter()
-    k_per_state = torch.bincount(state, minlength=n_states).to(torch.float64)
+    weights = None
+    nominal_cartesian = _on_grid_fraction(omega_nominal, im_size) >= 0.9
+    if opt.density_compensation == "pipe_menon" or (opt.density_compensation == "auto" and not nominal_cartesian):
+        weights = pipe_menon_dcf(omega, im_size)
+        weights = weights / weights.mean()
+        map_info["density_compensation"] = "pipe_menon"
+    per_sample = torch.ones(K, dtype=torch.float64, device=dev) if weights is None else weights.to(torch.float64)
+    k_per_state = torch.zeros(n_states, dtype=torch.float64, device=dev).index_add_(0, state, per_sample)
     energy = (maps.abs().to(torch.float64) ** 2).sum(1)  # (S, *N)
     diag = (k_per_state.reshape(-1, *([1] * nd)) * energy).sum(0)
     on = diag > 0
@@ -405,8 +421,8 @@ def reconstruct_samples(
         backend_used = "cartesian-fft"
     else:
         op = EncodingOperator(maps, omega, phi if B is not None else None, state=state,
-                              backend=backend, toeplitz=opt.toeplitz, dtype=opt.dtype)
-        rhs = op.adjoint(y)
+                              backend=backend, toeplitz=opt.toeplitz, dtype=opt.dtype, weights=weights)
+        rhs = op.weighted_adjoint(y)
         if opt.toeplitz:
             op.toeplitz_normal()  # kernels now, so the timing says where time goes
         normal = op.normal

@@ -54,8 +54,9 @@ def test_recon_config_corrects_motion(dataset: Path, tmp_path: Path, capsys: pyt
     assert img.get_data_dtype() == np.float32
     assert int(img.header["sform_code"]) == 1 and int(img.header["qform_code"]) == 1
     side = json.loads((tmp_path / "moco" / "corr.json").read_text())
-    for key in ("inputs", "parameters", "motion", "dropped_samples", "solver", "wall_time_s", "mocorecon_version"):
+    for key in ("GeneratedBy", "Sources", "parameters", "motion", "dropped_samples", "solver", "wall_time_s"):
         assert key in side
+    assert side["GeneratedBy"][0]["Name"] == "mocorecon" and side["GeneratedBy"][0]["Version"]
     assert side["motion"]["max_rotation_deg"] > 1.0
     assert len(side["solver"][0]["residual_history"]) == side["solver"][0]["iterations"] + 1
 
@@ -95,15 +96,15 @@ def test_batch_three_jobs_one_broken(dataset: Path, tmp_path: Path, capsys: pyte
     assert (tmp_path / "o1.nii.gz").exists() and (tmp_path / "o3.nii.gz").exists()
     assert not (tmp_path / "o2.nii.gz").exists()
     assert "broken" in stdout and "failed" in stdout and "missing.h5" in stdout
-    assert "2 of 3 jobs ok" in stdout
-    # --resume skips the finished jobs
+    assert "3 jobs: 2 ok, 1 failed (broken)" in stdout
+    # --resume skips the finished jobs, and counts them as skipped, not ok
     rc, stdout, _ = _run(["batch", str(jobs), "--resume"], capsys)
-    assert rc == 1 and stdout.count("skipped") == 2
+    assert rc == 1 and stdout.count("skipped") == 3 and "3 jobs: 2 skipped (up to date), 1 failed" in stdout
     # parallel workers give the same outcome
     for name in ("o1.nii.gz", "o3.nii.gz"):
         (tmp_path / name).unlink()
     rc, stdout, _ = _run(["batch", str(jobs), "--jobs", "2"], capsys)
-    assert rc == 1 and "2 of 3 jobs ok" in stdout
+    assert rc == 1 and "3 jobs: 2 ok, 1 failed (broken)" in stdout
     assert (tmp_path / "o1.nii.gz").exists() and (tmp_path / "o3.nii.gz").exists()
 
 

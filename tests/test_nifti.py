@@ -86,7 +86,7 @@ def test_oblique_geometry_roundtrip_with_nibabel(tmp_path, ext, handed):
     a = affine_lps(m[:, 0], m[:, 1], m[:, 2], p, dv, n)
     rng = np.random.default_rng(0)
     data = rng.random(tuple(n)).astype(np.float32)
-    out = write_nifti(tmp_path / f"img{ext}", data, a)
+    out = write_nifti(tmp_path / f"img{ext}", data, affine_lps=a)
     assert out == tmp_path / f"img{ext}"
 
     img = nib.load(out)
@@ -120,12 +120,12 @@ def test_oblique_geometry_roundtrip_with_nibabel(tmp_path, ext, handed):
 def test_axis_aligned_axcodes(tmp_path):
     # read = +x LPS (towards L), phase = +y (towards P), slice = +z (towards S)
     a = affine_lps([1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0], [1, 1, 1], [4, 4, 4])
-    out = write_nifti(tmp_path / "ax.nii.gz", np.ones((4, 4, 4)), a)
+    out = write_nifti(tmp_path / "ax.nii.gz", np.ones((4, 4, 4)), affine_lps=a)
     img = nib.load(out)
     assert nib.aff2axcodes(img.affine) == ("L", "P", "S")
     # the reverse directions give R, A, S
     a2 = affine_lps([-1, 0, 0], [0, -1, 0], [0, 0, 1], [0, 0, 0], [1, 1, 1], [4, 4, 4])
-    out2 = write_nifti(tmp_path / "ax2.nii", np.ones((4, 4, 4)), a2)
+    out2 = write_nifti(tmp_path / "ax2.nii", np.ones((4, 4, 4)), affine_lps=a2)
     assert nib.aff2axcodes(nib.load(out2).affine) == ("R", "A", "S")
 
 
@@ -138,12 +138,12 @@ def test_magnitude_float32_by_default_and_complex64_on_request(tmp_path):
     z = (rng.standard_normal((3, 4, 2)) + 1j * rng.standard_normal((3, 4, 2))).astype(
         np.complex128
     )
-    mag = write_nifti(tmp_path / "mag.nii.gz", z, a)
+    mag = write_nifti(tmp_path / "mag.nii.gz", z, affine_lps=a)
     img = nib.load(mag)
     assert img.get_data_dtype() == np.float32
     np.testing.assert_allclose(img.dataobj[...], np.abs(z), rtol=1e-6)
 
-    cpx = write_nifti(tmp_path / "cpx.nii.gz", torch.from_numpy(z), a, complex_output=True)
+    cpx = write_nifti(tmp_path / "cpx.nii.gz", torch.from_numpy(z), affine_lps=a, complex_output=True)
     img = nib.load(cpx)
     assert img.get_data_dtype() == np.complex64
     np.testing.assert_allclose(img.dataobj[...], z.astype(np.complex64))
@@ -151,7 +151,7 @@ def test_magnitude_float32_by_default_and_complex64_on_request(tmp_path):
     assert data.dtype == np.complex64
 
     # real input with complex_output gets a zero imaginary part
-    real = write_nifti(tmp_path / "r.nii", np.abs(z), a, complex_output=True)
+    real = write_nifti(tmp_path / "r.nii", np.abs(z), affine_lps=a, complex_output=True)
     d, _ = read_nifti(real)
     assert d.dtype == np.complex64 and np.all(d.imag == 0)
 
@@ -159,7 +159,7 @@ def test_magnitude_float32_by_default_and_complex64_on_request(tmp_path):
 def test_torch_conj_view_is_resolved(tmp_path):
     a = affine_lps([1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0], [1, 1, 1], [2, 2, 2])
     t = torch.complex(torch.ones(2, 2, 2), torch.full((2, 2, 2), 2.0)).conj()
-    out = write_nifti(tmp_path / "c.nii.gz", t, a, complex_output=True)
+    out = write_nifti(tmp_path / "c.nii.gz", t, affine_lps=a, complex_output=True)
     d, _ = read_nifti(out)
     np.testing.assert_allclose(d, np.full((2, 2, 2), 1 - 2j, dtype=np.complex64))
 
@@ -168,7 +168,7 @@ def test_4d_volume(tmp_path):
     m = oblique_m()
     a = affine_lps(m[:, 0], m[:, 1], m[:, 2], GEOM["p"], GEOM["dv"], GEOM["n"])
     data = np.arange(9 * 8 * 5 * 3, dtype=np.float32).reshape(9, 8, 5, 3)
-    out = write_nifti(tmp_path / "v4.nii.gz", torch.from_numpy(data), a)
+    out = write_nifti(tmp_path / "v4.nii.gz", torch.from_numpy(data), affine_lps=a)
     img = nib.load(out)
     assert img.shape == (9, 8, 5, 3)
     np.testing.assert_allclose(img.header.get_zooms()[:3], GEOM["dv"], rtol=1e-6)
@@ -179,11 +179,11 @@ def test_4d_volume(tmp_path):
 def test_bad_extension_shape_and_affine(tmp_path):
     a = np.eye(4)
     with pytest.raises(InputError, match="out.img"):
-        write_nifti(tmp_path / "out.img", np.ones((2, 2, 2)), a)
+        write_nifti(tmp_path / "out.img", np.ones((2, 2, 2)), affine_lps=a)
     with pytest.raises(InputError, match="read, phase, slice"):
-        write_nifti(tmp_path / "o.nii", np.ones((2, 2, 2, 2, 2)), a)
+        write_nifti(tmp_path / "o.nii", np.ones((2, 2, 2, 2, 2)), affine_lps=a)
     with pytest.raises(InputError, match="4x4"):
-        write_nifti(tmp_path / "o.nii", np.ones((2, 2, 2)), np.eye(3))
+        write_nifti(tmp_path / "o.nii", np.ones((2, 2, 2)), affine_lps=np.eye(3))
     assert not list(tmp_path.iterdir())
 
 
@@ -219,7 +219,7 @@ def test_sidecar_written_with_numpy_and_torch_values(tmp_path, ext):
         "converged": np.bool_(True),
         "bad": float("nan"),
     }
-    out = write_nifti(tmp_path / f"out{ext}", np.ones((2, 2, 2)), a, sidecar=side)
+    out = write_nifti(tmp_path / f"out{ext}", np.ones((2, 2, 2)), affine_lps=a, sidecar=side)
     js = tmp_path / "out.json"
     assert js == sidecar_path(out) and js.exists()
     text = js.read_text()
@@ -239,10 +239,10 @@ def test_sidecar_written_with_numpy_and_torch_values(tmp_path, ext):
 
 def test_unserialisable_sidecar_leaves_outputs_untouched(tmp_path):
     target = tmp_path / "o.nii.gz"
-    write_nifti(target, np.ones((2, 2, 2)), np.eye(4), sidecar={"a": 1})
+    write_nifti(target, np.ones((2, 2, 2)), affine_lps=np.eye(4), sidecar={"a": 1})
     before = target.read_bytes(), sidecar_path(target).read_bytes()
     with pytest.raises(TypeError):
-        write_nifti(target, np.zeros((2, 2, 2)), np.eye(4), sidecar={"a": object()})
+        write_nifti(target, np.zeros((2, 2, 2)), affine_lps=np.eye(4), sidecar={"a": object()})
     assert (target.read_bytes(), sidecar_path(target).read_bytes()) == before
     assert no_hidden_files(tmp_path)
 
@@ -252,7 +252,7 @@ def test_unserialisable_sidecar_leaves_outputs_untouched(tmp_path):
 
 def test_failed_save_keeps_old_file_and_leaves_no_temp(tmp_path, monkeypatch):
     target = tmp_path / "out.nii.gz"
-    write_nifti(target, np.ones((3, 3, 3)), np.eye(4))
+    write_nifti(target, np.ones((3, 3, 3)), affine_lps=np.eye(4))
     before = target.read_bytes()
     seen: list[Path] = []
 
@@ -263,7 +263,7 @@ def test_failed_save_keeps_old_file_and_leaves_no_temp(tmp_path, monkeypatch):
 
     monkeypatch.setattr(nib, "save", broken_save)
     with pytest.raises(OSError, match="disk full"):
-        write_nifti(target, np.zeros((3, 3, 3)), np.eye(4))
+        write_nifti(target, np.zeros((3, 3, 3)), affine_lps=np.eye(4))
     assert target.read_bytes() == before
     assert seen and seen[0].parent == tmp_path and seen[0].name.startswith(".")
     assert seen[0].name.endswith(".nii.gz")  # nibabel picks gzip from the name
@@ -289,7 +289,7 @@ def test_atomic_output_success_and_exception(tmp_path):
 
 def test_missing_folders_are_created(tmp_path):
     deep = tmp_path / "a" / "b" / "c" / "out.nii.gz"
-    write_nifti(deep, np.ones((2, 2, 2)), np.eye(4), sidecar={"k": 1})
+    write_nifti(deep, np.ones((2, 2, 2)), affine_lps=np.eye(4), sidecar={"k": 1})
     assert deep.exists() and (deep.parent / "out.json").exists()
     write_text_atomic(tmp_path / "x" / "y.txt", "hi")
     assert (tmp_path / "x" / "y.txt").read_text() == "hi"
@@ -315,7 +315,7 @@ def test_unwritable_folder_raises_input_error(tmp_path):
         if _can_write(locked):
             pytest.skip("running with privileges that ignore folder permissions (root)")
         with pytest.raises(InputError, match="locked"):
-            write_nifti(locked / "out.nii.gz", np.ones((2, 2, 2)), np.eye(4))
+            write_nifti(locked / "out.nii.gz", np.ones((2, 2, 2)), affine_lps=np.eye(4))
     finally:
         locked.chmod(0o700)
 
@@ -324,7 +324,7 @@ def test_folder_that_is_a_file_raises_input_error(tmp_path):
     blocker = tmp_path / "blocker"
     blocker.write_text("I am a file")
     with pytest.raises(InputError, match="blocker"):
-        write_nifti(blocker / "out.nii.gz", np.ones((2, 2, 2)), np.eye(4))
+        write_nifti(blocker / "out.nii.gz", np.ones((2, 2, 2)), affine_lps=np.eye(4))
 
 
 def test_temp_creation_failure_names_folder(tmp_path, monkeypatch):
@@ -371,7 +371,7 @@ def test_stack_shuffled_slices_sorted_single_group(tmp_path):
         np.testing.assert_allclose(aff @ np.r_[n // 2, k, 1.0], np.r_[pos[i], 1.0], atol=1e-9)
     # and the stacked file overlays correctly in nibabel
     vol = np.zeros((n[0], n[1], 5), dtype=np.float32)
-    out = write_nifti(tmp_path / "stack.nii.gz", vol, aff)
+    out = write_nifti(tmp_path / "stack.nii.gz", vol, affine_lps=aff)
     img = nib.load(out)
     np.testing.assert_allclose(
         apply_affine(img.affine, [n[0] // 2, n[1] // 2, 4]), FLIP @ pos[2], atol=1e-4

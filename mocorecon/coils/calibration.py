@@ -12,6 +12,9 @@ frame, rad/voxel of the solve grid) and returns unit-norm maps with their suppor
   (any trajectory), computed on a coarse grid and interpolated.
 - ``auto``: ``espirit`` when a fully sampled box of at least ``kernel + 2`` samples per axis
   exists, otherwise ``walsh``.
+- Non-Cartesian samples (radial, spiral): ``auto`` is Walsh on a density-compensated
+  (Pipe-Menon) low-resolution image; ``espirit`` calibrates on the gridded centre
+  (:func:`gridded_calibration`), which is less accurate (see :func:`estimate_coil_maps`).
 
 Scale-safe: every float32 step works on data divided by their largest magnitude.
 """
@@ -29,11 +32,11 @@ from torch import Tensor
 from ..operators.nufft import NUFFT
 from ..options import COIL_MAP_METHODS
 from .espirit import espirit_maps
-from .resample import dilate, normalize_maps, upsample_centered
+from .resample import box_average, dilate, normalize_maps, upsample_centered
 from .walsh import object_mask, walsh_maps
 
 __all__ = ["CoilMapEstimate", "COIL_MAP_METHODS", "estimate_coil_maps", "calibration_region",
-           "fully_sampled_box", "lowres_coil_images"]
+           "fully_sampled_box", "gridded_calibration", "lowres_coil_images", "pipe_menon_dcf"]
 
 
 
@@ -161,7 +164,11 @@ def lowres_coil_images(y: Tensor, omega: Tensor, im_size: tuple[int, ...], *, li
     yk = y[:, keep]
     peak = yk.abs().max() if yk.numel() else torch.tensor(0.0)
     yk = yk / torch.where(peak > 0, peak, torch.ones_like(peak))
-    nufft = NUFFT(coarse, omega[:, keep] * scale[:, None], backend=backend, dtype=dtype)
+    om = omega[:, keep] * scale[:, None]
+    if _on_grid_fraction(omega, im_size) < 0.9:  # non-Cartesian: compensate the sampling density
+        w = w.clone()
+        w[keep] = w[keep] * pipe_menon_dcf(om, coarse)
+    nufft = NUFFT(coarse, om, backend=backend, dtype=dtype)
     low = nufft.adjoint(yk * w[keep].to(dtype))
     lp = low.abs().max()
     return low / torch.where(lp > 0, lp, torch.ones_like(lp)), coarse
@@ -179,6 +186,75 @@ def _walsh(y: Tensor, omega: Tensor, im_size: tuple[int, ...], lines: tuple[int,
     maps = upsample_centered(maps_c, im_size)
     return CoilMapEstimate(normalize_maps(maps, mask), mask, "walsh",
                            {"coarse_grid": list(coarse), "calibration_size": calibration_size})
+
+
+def _on_grid_fraction(omega: Tensor, im_size: tuple[int, ...]) -> float:
+    n = torch.tensor(im_size, dtype=omega.dtype, device=omega.device)[:, None]
+    m = omega * n / (2 * math.pi)
+    return float(((m - torch.round(m)).abs() < 1e-3).all(0).double().mean()) if omega.numel() else 1.0
+
+
+def pipe_menon_dcf(omega: Tensor, grid: tuple[int, ...], *, iterations: int = 10, **_: Any) -> Tensor:
+    """Density compensation of non-Cartesian samples (Pipe & Menon 1999), (K,) real.
+
+    Pipe-Menon's fixed point ``w <- w / (w * K)``, with the convolution ``* K`` done on a
+    twice-oversampled Cartesian grid: each sample's weight goes to its nearest cell, a
+    three-cell box smooths it (a kernel about 1.5 cells of ``grid`` wide), and every sample
+    reads the density back at its cell. ``omega`` (nd, K) in rad/voxel of ``grid``. Any
+    overall scale (the consumers do not care). For 3D radial data this gives the familiar
+    ``|k|^2`` ramp."""
+    nd = omega.shape[0]
+    G = tuple(3 * n for n in grid)
+    Gt = torch.tensor(G, device=omega.device)[:, None]
+    cell = torch.floor((omega / (2 * math.pi) + 0.5) * Gt).long().clamp(min=0)
+    cell = torch.minimum(cell, Gt - 1)
+    lin = torch.zeros(omega.shape[1], dtype=torch.long, device=omega.device)
+    for d in range(nd):
+        lin = lin * G[d] + cell[d]
+    w = torch.ones(omega.shape[1], dtype=torch.float64, device=omega.device)
+    for _ in range(iterations):
+        g = torch.zeros(math.prod(G), dtype=torch.float64, device=omega.device).index_add_(0, lin, w)
+        g = box_average(g.reshape(1, *G).float(), 3)[0].reshape(-1).to(torch.float64)
+        w = w / g[lin].clamp_min(1e-12)
+        w = w / w.max()
+    return w.to(omega.dtype)
+
+
+def gridded_calibration(y: Tensor, omega: Tensor, im_size: tuple[int, ...], size: tuple[int, ...], *,
+                        backend: str = "auto", dtype: torch.dtype = torch.complex64, minimum: int = 8) -> Tensor:
+    """Cartesian calibration k-space (C, *box) from non-Cartesian samples of its region.
+
+    The samples inside the central ``size`` box of the grid's k-space are
+    density-compensated (:func:`pipe_menon_dcf`), taken to a coarse image over the same FOV
+    (``size`` voxels) with the adjoint NUFFT, and Fourier transformed back: gridding onto the
+    region's Cartesian points. Only the largest centred box whose every point has a sample
+    within its cell is returned (radial and spiral data cover a ball or a disc, not the
+    corners of the box), which ESPIRiT then calibrates from."""
+    n = torch.tensor(im_size, dtype=omega.dtype, device=omega.device)[:, None]
+    sz = torch.tensor(size, dtype=omega.dtype, device=omega.device)[:, None]
+    half = math.pi * sz / n
+    inside = (omega.abs() < half).all(0)
+    om = omega[:, inside] * n / sz  # rad/voxel of the coarse grid
+    yk = y[:, inside]
+    peak = yk.abs().max() if yk.numel() else torch.tensor(1.0)
+    yk = yk / torch.where(peak > 0, peak, torch.ones_like(peak))
+    # which Cartesian points of the region have a sample nearby (nearest-point histogram)
+    cell = torch.round(om / (2 * math.pi) * sz + sz // 2).long()
+    ok = ((cell >= 0) & (cell < sz.long())).all(0)
+    lin = torch.zeros(int(ok.sum()), dtype=torch.long, device=omega.device)
+    for d in range(len(size)):
+        lin = lin * size[d] + cell[d, ok]
+    counts = torch.zeros(math.prod(size), dtype=torch.float64, device=omega.device).index_add_(
+        0, lin, torch.ones(lin.numel(), dtype=torch.float64, device=omega.device)).reshape(size)
+    box = fully_sampled_box(counts, minimum=min(minimum, *size))
+    if box is None:
+        raise ValueError("gridded calibration: the samples cover no centred region of the calibration box")
+    w = pipe_menon_dcf(om, size)
+    low = NUFFT(size, om, backend=backend, dtype=dtype).adjoint(yk * w.to(dtype))
+    dims = tuple(range(1, len(size) + 1))
+    ks = torch.fft.fftshift(torch.fft.fftn(torch.fft.ifftshift(low, dim=dims), dim=dims), dim=dims)
+    lo = [s_ // 2 - b // 2 for s_, b in zip(size, box)]
+    return ks[(slice(None), *[slice(a, a + b) for a, b in zip(lo, box)])]
 
 
 def _energy_outside(calib: Tensor, im_size: tuple[int, ...], mask: Tensor) -> float:
@@ -239,6 +315,27 @@ def estimate_coil_maps(y: Tensor, omega: Tensor, im_size: tuple[int, ...], *, me
         return _walsh(y, omega, im_size, lines, calibration_size, backend, dtype)
     size = _region_sizes(im_size, lines, calibration_size)
     minimum = kernel + 2
+    if _on_grid_fraction(omega, im_size) < 0.9:
+        # Non-Cartesian: ``auto`` uses Walsh on the density-compensated low-resolution image.
+        # ESPIRiT on the gridded centre is available (``espirit``) but needs gridding accurate
+        # enough for ESPIRiT's k-space consistency: measured on a 24^3 golden-angle kooshball,
+        # its maps agree with the true ones to 0.878 (Walsh: 0.992).
+        if method == "auto":
+            est = _walsh(y, omega, im_size, lines, calibration_size, backend, dtype)
+            est.info["note"] = "non-Cartesian samples: Walsh maps from a density-compensated low-resolution image"
+            return est
+        calib = gridded_calibration(y, omega, im_size, size, backend=backend, dtype=dtype, minimum=minimum)
+        size = tuple(calib.shape[1:])
+        k_eff = max(3, min(kernel, min(size) - 2))
+        res = espirit_maps(calib, im_size, kernel=k_eff, threshold=threshold, crop=crop, dtype=dtype)
+        mask = res.eigenvalue > crop
+        missed = _energy_outside(calib, im_size, mask)
+        if missed > 0.05:
+            raise ValueError(f"coil_maps_method espirit: the eigenvalue crop leaves {100 * missed:.0f}% of the gridded "
+                             "centre's energy outside the maps (gridding not consistent enough for ESPIRiT)")
+        return CoilMapEstimate(normalize_maps(res.uncropped, mask), mask, "espirit",
+                               {"calibration_region": list(size), "kernels": res.n_kernels, "kernel": k_eff,
+                                "threshold": threshold, "crop": crop, "calibration_source": "gridded"})
     best = None
     for source, (ys, om) in (("data", (y, omega)), ("gathered", fallback)) if fallback is not None \
             else (("data", (y, omega)),):

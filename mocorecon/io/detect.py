@@ -1,4 +1,4 @@
-"""Tell raw-data and image files apart by content, not by extension.
+"""Tell raw-data and image files apart by content, not by extension, and read raw data.
 
 - ISMRMRD: HDF5 (the 8-byte signature ``\\x89HDF\\r\\n\\x1a\\n``).
 - Siemens twix (``.dat``): VD/VE files start with a multi-RAID header whose first two
@@ -13,8 +13,12 @@ import gzip
 import os
 import struct
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-__all__ = ["detect_format", "FORMAT_NAMES"]
+if TYPE_CHECKING:
+    from .rawdata import RawData
+
+__all__ = ["detect_format", "read_raw", "FORMAT_NAMES"]
 
 #: What :func:`detect_format` returns, with a description for messages.
 FORMAT_NAMES = {
@@ -64,3 +68,27 @@ def detect_format(path: str | os.PathLike[str]) -> str:
         return "text"
     except UnicodeDecodeError:
         return "unknown"
+
+
+def read_raw(path: str | os.PathLike[str], *, tick_s: float = 2.5e-3, kspace_sign: str = "auto") -> RawData:
+    """Read raw k-space from an ISMRMRD or Siemens twix file (detected by content) into
+    :class:`~mocorecon.io.rawdata.RawData`; anything else is a one-line error saying what the
+    file is."""
+    from ..errors import InputError
+
+    src = os.fspath(path)
+    try:
+        kind = detect_format(src)
+    except IsADirectoryError:
+        raise InputError(f"{src}: is a folder, not a raw-data file") from None
+    except OSError as exc:
+        raise InputError(f"{src}: cannot read ({exc.strerror or exc})") from None
+    if kind == "ismrmrd":
+        from .ismrmrd import read_ismrmrd
+
+        return read_ismrmrd(src, tick_s=tick_s, kspace_sign=kspace_sign)
+    if kind == "twix":
+        from .twix import read_twix
+
+        return read_twix(src, tick_s=tick_s, kspace_sign=kspace_sign)
+    raise InputError(f"{src}: {FORMAT_NAMES[kind]}; kspace must be an ISMRMRD (.h5) or Siemens twix (.dat) file")

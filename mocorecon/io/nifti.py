@@ -72,11 +72,29 @@ def sidecar_path(nifti_path: str | os.PathLike[str]) -> Path:
     return p.with_name(p.name[: -len(ext)] + ".json")
 
 
+def _lps_affine(func: str, positional: tuple[Any, ...], affine_ras: ArrayLike | None,
+                affine_lps: ArrayLike | None) -> np.ndarray:
+    """The voxel -> LPS affine from exactly one of the keywords ``affine_ras`` / ``affine_lps``."""
+    if positional:
+        raise TypeError(
+            f"{func}() takes the affine as a keyword: affine_ras= (voxel -> RAS+ mm, as nibabel and "
+            "Reconstruction.affine give it) or affine_lps= (voxel -> patient LPS mm, as "
+            "Reconstruction.affine_lps and mocorecon.geometry.grid.affine_lps give it); a positional "
+            "affine is ambiguous (the two differ by a flip of x and y)")
+    if (affine_ras is None) == (affine_lps is None):
+        raise TypeError(f"{func}() needs exactly one of affine_ras= and affine_lps=, "
+                        f"got {'both' if affine_ras is not None else 'neither'}")
+    if affine_ras is not None:
+        return LPS_TO_RAS @ _affine4(affine_ras, "affine_ras")  # diag(-1, -1, 1, 1) is its own inverse
+    return _affine4(affine_lps, "affine_lps")
+
+
 def write_nifti(
     path: str | os.PathLike[str],
     image: Any,
-    affine_lps: ArrayLike,
-    *,
+    *args: Any,
+    affine_ras: ArrayLike | None = None,
+    affine_lps: ArrayLike | None = None,
     complex_output: bool = False,
     sidecar: Mapping[str, Any] | None = None,
 ) -> Path:
@@ -89,8 +107,13 @@ def write_nifti(
     image : numpy.ndarray or torch.Tensor, shape (N0, N1, N2) or (N0, N1, N2, V)
         Real or complex image, axes (read, phase, slice[, volume]). A 2D (N0, N1) image is
         written as a single slice.
-    affine_lps : array_like, shape (4, 4)
-        Voxel index -> patient LPS (mm), e.g. from :func:`affine_lps` or :func:`stack_affine`.
+    affine_ras, affine_lps : array_like, shape (4, 4), keyword only
+        The geometry, given exactly one way: voxel index -> RAS+ mm (NIfTI world space, what
+        nibabel and :attr:`Reconstruction.affine <mocorecon.pipeline.run.Reconstruction.affine>`
+        hold), or voxel index -> patient LPS mm (ISMRMRD's frame, e.g. from :func:`affine_lps`,
+        :func:`stack_affine` or ``Reconstruction.affine_lps``). A positional affine is a
+        ``TypeError``: the two frames differ by a flip of x and y, and guessing wrong writes a
+        file mirrored left-right and front-back.
     complex_output : bool, optional
         Write complex64 (real input gets a zero imaginary part). Default: magnitude float32.
     sidecar : mapping, optional
@@ -106,6 +129,8 @@ def write_nifti(
 
     Raises
     ------
+    TypeError
+        A positional affine, or not exactly one of ``affine_ras`` and ``affine_lps``.
     InputError
         On a wrong extension, image shape or affine, or an unwritable folder.
 
@@ -114,9 +139,21 @@ def write_nifti(
     The file holds ``affine_ras = diag(-1, -1, 1, 1) @ affine_lps`` as sform and qform (code 1,
     scanner), spatial units mm and temporal units s. With a non-orthogonal (sheared) affine
     the qform can only hold its closest rotation; the sform stays exact.
+
+    Examples
+    --------
+    >>> import numpy as np, tempfile, os
+    >>> out = os.path.join(tempfile.mkdtemp(), "img.nii.gz")
+    >>> write_nifti(out, np.ones((2, 2, 2)), affine_lps=np.eye(4)).name
+    'img.nii.gz'
+    >>> write_nifti(out, np.ones((2, 2, 2)), np.eye(4))
+    Traceback (most recent call last):
+    ...
+    TypeError: write_nifti() takes the affine as a keyword: ...
     """
+    aff = _lps_affine("write_nifti", args, affine_ras, affine_lps)
     target = Path(os.fspath(path))
-    img = nifti_image(image, affine_lps, complex_output=complex_output, name=str(target))
+    img = nifti_image(image, affine_lps=aff, complex_output=complex_output, name=str(target))
     sidecar_text = json_dumps(dict(sidecar)) if sidecar is not None else None
     with AtomicGroup() as group:
         save_nifti(img, group.stage(target))
@@ -126,15 +163,16 @@ def write_nifti(
     return target
 
 
-def nifti_image(image: Any, affine_lps: ArrayLike, *, complex_output: bool = False,
-                name: str = "output") -> nib.Nifti1Image:
+def nifti_image(image: Any, *args: Any, affine_ras: ArrayLike | None = None, affine_lps: ArrayLike | None = None,
+                complex_output: bool = False, name: str = "output") -> nib.Nifti1Image:
     """The NIfTI-1 image :func:`write_nifti` writes, built in memory (nothing is written).
 
-    Parameters are those of :func:`write_nifti`; ``name`` is the output named in errors.
+    Parameters are those of :func:`write_nifti` (exactly one of the keywords ``affine_ras``
+    and ``affine_lps``); ``name`` is the output named in errors.
     """
+    aff = _lps_affine("nifti_image", args, affine_ras, affine_lps)
     target = Path(name)
     _nifti_kind(target)
-    aff = _affine4(affine_lps)
     data = to_numpy(image)
     if data.ndim == 2:
         data = data[:, :, None]
@@ -152,7 +190,7 @@ def nifti_image(image: Any, affine_lps: ArrayLike, *, complex_output: bool = Fal
             np.float32
         )
     data = np.ascontiguousarray(data)
-    ras = affine_ras(aff)
+    ras = LPS_TO_RAS @ aff  # (the keyword affine_ras shadows the function here)
     img = nib.Nifti1Image(data, ras)
     hdr = img.header
     hdr.set_data_dtype(data.dtype)

@@ -41,8 +41,9 @@ from ..errors import ConfigError, InputError
 from .atomic import AtomicGroup, json_dumps, temporary_name_pattern, to_jsonable, write_target
 from .nifti import nifti_image, save_nifti, sidecar_path
 
-__all__ = ["OutputPlan", "check_batch_outputs", "check_destination", "fingerprint", "group_path", "input_files",
-           "plan_outputs", "remove_temporaries", "up_to_date", "write_outputs"]
+__all__ = ["CODE_URL", "OutputPlan", "check_batch_outputs", "check_destination", "fingerprint", "generated_by",
+           "group_path", "input_files", "plan_outputs", "remove_temporaries", "software_versions", "sources",
+           "up_to_date", "write_outputs"]
 
 _HASH_CHUNK = 1 << 20
 
@@ -290,6 +291,37 @@ def remove_temporaries(cfg: Any) -> list[Path]:
 
 
 # --------------------------------------------------------------------------- provenance
+#: Where mocorecon's code lives (the sidecar's ``GeneratedBy[0].CodeURL``).
+CODE_URL = "https://github.com/mocorecon/mocorecon"
+
+
+def generated_by() -> list[dict[str, str]]:
+    """The BIDS ``GeneratedBy`` entry of a sidecar: name, version and code URL of mocorecon."""
+    return [{"Name": "mocorecon", "Version": __version__, "CodeURL": CODE_URL}]
+
+
+def sources(cfg: Any) -> list[str]:
+    """The BIDS ``Sources`` of a sidecar: the data files a run read (k-space, tracking log,
+    cross-calibration file, coil maps; not the config, whose content is in ``parameters``), as
+    the config resolved them (absolute paths)."""
+    return [str(p) for key, p in input_files(cfg).items() if key != "config"]
+
+
+def software_versions() -> dict[str, str | None]:
+    """Versions of Python and of the packages that compute an image (None: not installed)."""
+    import platform
+    from importlib import metadata
+
+    out: dict[str, str | None] = {"python": platform.python_version()}
+    for name in ("numpy", "torch", "finufft", "torchkbnufft", "cufinufft"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            if name != "cufinufft":  # a CUDA extra: listed only where installed
+                out[name] = None
+    return out
+
+
 def _sha256(path: str | os.PathLike[str]) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:
@@ -400,7 +432,7 @@ def write_outputs(plan: OutputPlan, groups: Sequence[tuple[Any, Any]], stats: di
             digests = []
             for (img, aff), path in zip(groups, paths):
                 current = path
-                nimg = nifti_image(img, aff, complex_output=complex_output, name=str(path))
+                nimg = nifti_image(img, affine_lps=aff, complex_output=complex_output, name=str(path))
                 tmp = group.stage(path)
                 save_nifti(nimg, tmp)
                 digests.append(_sha256(tmp))

@@ -19,7 +19,8 @@ from ..errors import InputError
 from ..geometry.grid import to_numpy
 from .atomic import atomic_output
 
-__all__ = ["motion_plot_figure", "save_png", "write_comparison_png", "write_motion_plot"]
+__all__ = ["PATIENT_PLANES", "comparison_figure", "motion_plot_figure", "plane_names", "save_png",
+           "write_comparison_png", "write_motion_plot"]
 
 _AXIS_COLOURS = ("tab:red", "tab:green", "tab:blue")
 
@@ -139,6 +140,50 @@ def _as_volume(name: str, v: Any) -> np.ndarray:
     return np.nan_to_num(arr, nan=0.0, posinf=0.0, neginf=0.0)
 
 
+#: Plane names by the patient (LPS) axis of their normal: x (left-right), y (posterior-anterior),
+#: z (inferior-superior).
+PATIENT_PLANES = ("sagittal", "coronal", "axial")
+
+
+def plane_names(affine_lps: Any = None) -> tuple[str, str, str]:
+    """Names of the planes normal to array axes 0, 1 and 2 of a volume, by patient anatomy.
+
+    Parameters
+    ----------
+    affine_lps : array_like (4, 4) or (3, 3), optional
+        Voxel -> patient LPS affine of the volume (its first three columns are the read, phase
+        and slice directions times the voxel sizes). Without it the axes are taken as close to
+        x, y, z: ``("sagittal", "coronal", "axial")``.
+
+    Returns
+    -------
+    tuple of 3 str
+        For each array axis, the plane spanned by the two other axes is named by the patient
+        axis its normal lies closest to: x ``sagittal``, y ``coronal``, z ``axial``. An oblique
+        plane gets the name of the nearest one.
+
+    Examples
+    --------
+    A sagittal slab (read along z, phase along y, slices along x):
+
+    >>> plane_names([[0, 0, 1, 0], [0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
+    ('axial', 'coronal', 'sagittal')
+    """
+    if affine_lps is None:
+        return PATIENT_PLANES
+    cols = np.asarray(to_numpy(affine_lps), dtype=np.float64)[:3, :3]
+    if cols.shape != (3, 3) or not np.all(np.isfinite(cols)):
+        raise InputError(f"affine_lps must be a finite 4x4 (or 3x3) matrix, got shape {np.shape(affine_lps)}")
+    names = []
+    for axis in range(3):
+        u, v = (cols[:, a] for a in range(3) if a != axis)
+        normal = np.cross(u, v)
+        if not np.linalg.norm(normal) > 0:
+            raise InputError(f"affine_lps is singular: {cols.tolist()}")
+        names.append(PATIENT_PLANES[int(np.argmax(np.abs(normal)))])
+    return names[0], names[1], names[2]
+
+
 def write_comparison_png(
     path: str | os.PathLike[str],
     volumes: Mapping[str, Any],
@@ -146,43 +191,68 @@ def write_comparison_png(
     metrics: Mapping[str, str] | None = None,
     reference: str | None = None,
     voxel_size_mm: Sequence[float] | None = None,
+    affine_lps: Any = None,
     title: str | None = None,
     dpi: int = 110,
 ) -> Path:
     """Orthogonal central slices of several volumes, one row per volume, as a PNG.
 
+    See :func:`comparison_figure` for the parameters; ``path`` is the PNG (missing folders are
+    created, written atomically) and ``dpi`` its resolution.
+
+    Returns
+    -------
+    pathlib.Path
+        The PNG path.
+    """
+    fig = comparison_figure(volumes, metrics=metrics, reference=reference, voxel_size_mm=voxel_size_mm,
+                            affine_lps=affine_lps, title=title)
+    return _save_png(fig, path, dpi)
+
+
+def comparison_figure(
+    volumes: Mapping[str, Any],
+    *,
+    metrics: Mapping[str, str] | None = None,
+    reference: str | None = None,
+    voxel_size_mm: Sequence[float] | None = None,
+    affine_lps: Any = None,
+    title: str | None = None,
+) -> Figure:
+    """The figure of :func:`write_comparison_png`, in memory (nothing is written).
+
     Parameters
     ----------
-    path : str or os.PathLike
-        Output PNG; missing folders are created.
     volumes : mapping of str to array_like, each shape (N0, N1, N2)
         Row label -> volume with axes (read, phase, slice) (e.g. "truth", "motion-free",
-        "uncorrected", "corrected"), in row order. Complex volumes are shown as magnitude;
-        non-finite values as 0. A 2D volume (N0, N1) or (N0, N1, 1) shows its single slice.
+        "uncorrected", "corrected"), in row order, all on the same grid. Complex volumes are
+        shown as magnitude; non-finite values as 0. A 2D volume (N0, N1) or (N0, N1, 1) shows
+        its single slice.
     metrics : mapping of str to str, optional
         Row label -> text shown under that row (e.g. "NRMSE 0.041, SSIM 0.97").
     reference : str, optional
         Row whose 99.5th magnitude percentile sets the common grey scale ``[0, p99.5]`` for all
         panels. Default: "truth" if present, else the first volume.
     voxel_size_mm : sequence of 3 float, optional
-        Voxel size (read, phase, slice), mm, for the panels' aspect ratio (default isotropic).
+        Voxel size (read, phase, slice), mm, for the panels' aspect ratio. Default: from
+        ``affine_lps`` when given, else isotropic.
+    affine_lps : array_like (4, 4), optional
+        Voxel -> patient LPS affine of the volumes: each column is named by the patient plane
+        it shows (:func:`plane_names`). Without it the names assume read, phase, slice close
+        to x, y, z.
     title : str, optional
         Figure title.
-    dpi : int, optional
-        Resolution of the PNG.
 
     Returns
     -------
-    pathlib.Path
-        The PNG path.
+    matplotlib.figure.Figure
 
     Notes
     -----
     Columns are the planes through the centre index ``N // 2`` (the FOV centre) normal to
-    axis 0 ("sagittal", ``v[N0//2, :, :]``), axis 1 ("coronal", ``v[:, N1//2, :]``) and axis 2
-    ("axial", ``v[:, :, N2//2]``); the names assume read, phase, slice close to x, y, z. Each
-    panel shows its first remaining axis horizontally and the second vertically, origin lower
-    left.
+    array axis 0 (``v[N0//2, :, :]``), 1 (``v[:, N1//2, :]``) and 2 (``v[:, :, N2//2]``),
+    titled by their patient plane (sagittal, coronal or axial) and the index fixed. Each panel
+    shows its first remaining axis horizontally and the second vertically, origin lower left.
     """
     if not volumes:
         raise InputError("comparison figure needs at least one volume")
@@ -195,6 +265,9 @@ def write_comparison_png(
         reference = "truth" if "truth" in vols else next(iter(vols))
     if reference not in vols:
         raise InputError(f"reference volume {reference!r} is not one of {list(vols)}")
+    names = plane_names(affine_lps)
+    if voxel_size_mm is None and affine_lps is not None:
+        voxel_size_mm = np.linalg.norm(np.asarray(to_numpy(affine_lps), dtype=np.float64)[:3, :3], axis=0)
     dv = np.ones(3) if voxel_size_mm is None else np.asarray(voxel_size_mm, dtype=np.float64)
     if dv.shape != (3,) or np.any(~np.isfinite(dv)) or np.any(dv <= 0):
         raise InputError(f"voxel_size_mm must be 3 positive sizes, got {voxel_size_mm}")
@@ -205,7 +278,7 @@ def write_comparison_png(
         vmax = float(ref.max()) if ref.max() > 0 else 1.0
 
     all_2d = all(v.shape[2] == 1 for v in vols.values())
-    planes = (("axial", 2),) if all_2d else (("sagittal", 0), ("coronal", 1), ("axial", 2))
+    planes = ((names[2], 2),) if all_2d else tuple((names[a], a) for a in range(3))
     ncols, nrows = len(planes), len(vols)
     fig = Figure(figsize=(3.2 * ncols + 0.6, 3.2 * nrows + 0.4), layout="constrained")
     axes = np.asarray(fig.subplots(nrows, ncols, squeeze=False))
@@ -240,4 +313,4 @@ def write_comparison_png(
             axes[r, ncols // 2].set_xlabel(str(metrics[name]), fontsize="medium")
     if title is not None:
         fig.suptitle(title)
-    return _save_png(fig, path, dpi)
+    return fig

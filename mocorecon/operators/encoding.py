@@ -38,11 +38,16 @@ class EncodingOperator(LinearOperator):
         NUFFT backend (see :mod:`mocorecon.operators.nufft`).
     toeplitz : bool
         Apply ``normal`` with the Toeplitz operator (default) instead of a NUFFT pair.
+    weights : Tensor, shape (K,), optional
+        Real sample weights ``W`` (density compensation). ``normal`` is then
+        ``E^H W E`` and :meth:`weighted_adjoint` gives ``E^H W y``: the weighted least-squares
+        problem, which converges in far fewer CG iterations for non-uniform sampling.
+        ``forward`` and ``adjoint`` stay the plain ``E`` and ``E^H``.
     """
 
     def __init__(self, maps: Tensor, omega: Tensor, phi: Tensor | None = None, *,
                  state: Tensor | None = None, backend: str = "auto", toeplitz: bool = True,
-                 dtype: torch.dtype = torch.complex64) -> None:
+                 dtype: torch.dtype = torch.complex64, weights: Tensor | None = None) -> None:
         if maps.ndim == omega.shape[0] + 1:
             maps = maps[None]
         n_states, n_coils = maps.shape[:2]
@@ -72,6 +77,8 @@ class EncodingOperator(LinearOperator):
         self.phase = PhaseOp(phi) if phi is not None else None
         self.use_toeplitz = toeplitz
         self._omega_sorted = omega_sorted
+        self.weights = None if weights is None else weights.to(self.maps.real.dtype)
+        self._weights_sorted = None if weights is None else self.weights[order]
         self._toeplitz: ToeplitzNormal | None = None
 
     @property
@@ -83,7 +90,8 @@ class EncodingOperator(LinearOperator):
         if self._toeplitz is None:
             kernels, start = [], 0
             for c in self.counts:
-                kernels.append(toeplitz_kernel(self._omega_sorted[:, start : start + c], self.im_size,
+                w = None if self._weights_sorted is None else self._weights_sorted[start : start + c]
+                kernels.append(toeplitz_kernel(self._omega_sorted[:, start : start + c], self.im_size, w,
                                                backend=self.backend, dtype=self.dtype))
                 start += c
             self._toeplitz = ToeplitzNormal(torch.stack(kernels), self.maps)
@@ -109,7 +117,12 @@ class EncodingOperator(LinearOperator):
             start += c
         return out
 
+    def weighted_adjoint(self, y: Tensor) -> Tensor:
+        """``E^H W y`` (``E^H y`` without weights)."""
+        return self.adjoint(y if self.weights is None else y * self.weights.to(y.real.dtype))
+
     def normal(self, x: Tensor) -> Tensor:
+        """``E^H W E x`` (``E^H E x`` without weights)."""
         if self.use_toeplitz:
             return self.toeplitz_normal()(x.to(self.dtype))
-        return self.adjoint(self.forward(x))
+        return self.weighted_adjoint(self.forward(x))

@@ -110,6 +110,7 @@ class ReconConfig:
     coil_maps_method: str = "auto"
     coil_maps_frame: str = "scanner"
     kspace_sign: str = "auto"
+    trajectory_units: str = "auto"
     prewhiten: bool = True
     complex: bool = False
     motion_plot: Path | None = None
@@ -281,10 +282,14 @@ def config_from_dict(data: dict[str, Any], *, source: str = "<dict>", base: Path
     """Build a validated :class:`ReconConfig` from a mapping of YAML keys.
 
     ``config_file`` is the YAML file the keys came from (an input the outputs must not
-    overwrite); ``source`` is what error messages call it.
+    overwrite); ``source`` is what error messages call it. Relative paths resolve against
+    ``base``, by default the current directory, so every path in the config (and in the
+    sidecar that records it) is absolute.
     """
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a mapping of keys, got {type(data).__name__}")
+    if base is None:
+        base = Path.cwd()
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
         if not isinstance(key, str) or _field_name(key) not in _FIELDS:
@@ -295,7 +300,7 @@ def config_from_dict(data: dict[str, Any], *, source: str = "<dict>", base: Path
         raise ConfigError(f"{source}: missing required key 'kspace'")
     if require_output and "output" not in kwargs:
         raise ConfigError(f"{source}: missing required key 'output'")
-    if "output" not in kwargs and base is not None:
+    if "output" not in kwargs:
         kwargs["output"] = base / "recon.nii.gz"
     _check_names(kwargs, source)
     return ReconConfig(**kwargs, source=source, config_file=config_file)

@@ -4,7 +4,8 @@
    tracking log, cross-calibration, truth).
 2. Three reconstructions: motion-free data, moving data uncorrected, moving data corrected.
 3. NRMSE and SSIM of each against the truth, printed, and a PNG with three orthogonal slices
-   of each, side by side (like the seed paper's Figure 3).
+   of each, side by side (like the seed paper's Figure 3), each named by the patient plane
+   (sagittal, coronal, axial) the slab's direction cosines put it closest to.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ def run_demo(outdir: str | Path = "mocorecon_demo", *, iterations: int = 15, dev
         "corrected": load_config(sim.config, {**common, "output": str(out / "corrected.nii.gz"),
                                               "motion_plot": str(out / "motion.png")}),
     }
-    truth, _ = read_nifti(sim.truth)
+    truth, truth_lps = read_nifti(sim.truth)
     volumes: dict[str, np.ndarray] = {"truth": np.abs(truth)}
     metrics: dict[str, dict[str, float]] = {}
     stats: dict[str, Any] = {}
@@ -70,7 +71,8 @@ def run_demo(outdir: str | Path = "mocorecon_demo", *, iterations: int = 15, dev
         metrics[name] = {"nrmse": nrmse(img, truth), "ssim": ssim(img, truth), "seconds": time.perf_counter() - t}
         stats[name] = res.stats
     text = {k: f"NRMSE {v['nrmse']:.3f}  SSIM {v['ssim']:.3f}" for k, v in metrics.items()}
-    png = write_comparison_png(out / "demo_comparison.png", volumes, metrics=text,
+    # panels named by the patient plane they show, from the slab's direction cosines
+    png = write_comparison_png(out / "demo_comparison.png", volumes, metrics=text, affine_lps=truth_lps,
                                title=TITLES.get(scenario, "mocorecon demo"))
     if not quiet:
         m = stats["corrected"].get("motion", {})

@@ -17,11 +17,13 @@ Choices where DESIGN is silent
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import logging
 import os
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,7 +32,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._version import __version__
 from ..errors import ConfigError, InputError
 from ..geometry.frames import (
     PATIENT_POSITION_DEVICE,
@@ -39,12 +40,22 @@ from ..geometry.frames import (
     slice_matrix,
 )
 from ..geometry.grid import affine_lps, affine_ras, centre_crop, centre_pad, stack_affine
-from ..io.ismrmrd import read_ismrmrd
+from ..io.detect import read_raw
+from ..io.ismrmrd.header import sequence_info
 from ..io.nifti import read_nifti
-from ..io.outputs import OutputPlan, group_path, plan_outputs, write_outputs
+from ..io.outputs import (
+    OutputPlan,
+    generated_by,
+    group_path,
+    plan_outputs,
+    software_versions,
+    sources,
+    write_outputs,
+)
 from ..io.rawdata import RawData
 from ..io.tracking import read_cross_calibration, read_tracking
 from ..kspace.cartesian import cartesian_kspace
+from ..kspace.trajectory import trajectory_kspace
 from ..motion.readout_motion import inplane_motion, motion_parameters, motion_summary, readout_motion
 from ..reconstruction import ReconOptions, reconstruct_samples
 from .config import ReconConfig, config_from_dict, load_config
@@ -53,7 +64,7 @@ __all__ = ["reconstruct", "Reconstruction", "cross_calibration_for"]
 
 log = logging.getLogger("mocorecon")
 
-@dataclass
+@dataclass(repr=False)
 class Reconstruction:
     """Result of :func:`reconstruct`.
 
@@ -70,7 +81,9 @@ class Reconstruction:
     stats : dict
         Everything the JSON sidecar records.
     outputs : list of Path
-        Files written (empty unless ``write=True``).
+        Files written (empty unless ``write=True`` or :meth:`save`).
+    config : ReconConfig or None
+        The validated config the result was made from (paths absolute).
     """
 
     image: Tensor
@@ -78,6 +91,66 @@ class Reconstruction:
     affine_lps: np.ndarray
     stats: dict[str, Any] = field(default_factory=dict)
     outputs: list[Path] = field(default_factory=list)
+    config: ReconConfig | None = None
+    #: every slice group as (image, affine_lps): what the NIfTI files hold
+    _groups: list[tuple[Tensor, np.ndarray]] = field(default_factory=list)
+    #: the motion plot's data (times, rotations, translations, reference time, title), if one is configured
+    _plot: dict[str, Any] | None = None
+
+    def __repr__(self) -> str:
+        shape = "x".join(str(n) for n in self.image.shape)
+        dtype = str(self.image.dtype).removeprefix("torch.")
+        rows = "; ".join(" ".join(f"{v:.4g}" for v in row) for row in np.asarray(self.affine)[:3])
+        its = [int(r["iterations"]) for r in self.stats.get("solver", [])]
+        it_text = "?" if not its else str(its[0]) if len(its) == 1 else f"{min(its)}..{max(its)} over {len(its)} solves"
+        return f"Reconstruction(image {shape} {dtype}, affine_ras [{rows}], iterations {it_text})"
+
+    def save(self, path: str | os.PathLike[str], *, complex_output: bool | None = None) -> list[Path]:
+        """Write the NIfTI and its JSON sidecar exactly as ``mocorecon recon`` does.
+
+        The outputs are checked first (none may overwrite an input; extensions and folders as
+        for ``recon``), then written together, all or none (:mod:`mocorecon.io.outputs`). A
+        split 2D stack also writes ``<name>_group<N>`` files, and a ``motion_plot`` in the config
+        is written too. The sidecar records ``path`` as the output.
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+            ``.nii`` or ``.nii.gz``; the sidecar goes next to it (``out.nii.gz`` -> ``out.json``).
+        complex_output : bool, optional
+            complex64 instead of magnitude float32; default: the config's ``complex``.
+
+        Returns
+        -------
+        list of Path
+            The NIfTI files, then the plot (also in :attr:`outputs`).
+        """
+        if self.config is None or not self._groups:
+            raise ValueError("Reconstruction.save needs the result of mocorecon.reconstruct (it has no config)")
+        changes: dict[str, Any] = {"output": Path(os.path.abspath(os.fspath(path)))}
+        if complex_output is not None:
+            changes["complex"] = bool(complex_output)
+        cfg = dataclasses.replace(self.config, **changes)
+        plan = plan_outputs(cfg)
+        stats = {k: v for k, v in self.stats.items() if k != "provenance"}
+        stats["parameters"] = cfg.to_dict()
+        if cfg.motion_plot is not None and self._plot is None:
+            msg = _no_plot_message(cfg)
+            stats["warnings"] = [*stats.get("warnings", []), msg]
+            warnings.warn(msg, UserWarning, stacklevel=2)
+        self.outputs = self._write(plan, stats, cfg)
+        return self.outputs
+
+    def _write(self, plan: OutputPlan, stats: dict[str, Any], cfg: ReconConfig) -> list[Path]:
+        """Every output of ``plan``: the slice groups' NIfTIs, their sidecars and the motion plot."""
+        figure = None
+        if self._plot is not None and plan.motion_plot is not None:
+            from ..io.plots import motion_plot_figure
+
+            figure = motion_plot_figure(**self._plot)
+        stats["warnings"] = list(dict.fromkeys(stats.get("warnings", [])))
+        return write_outputs(plan, [(img.numpy(), aff) for img, aff in self._groups], stats,
+                             complex_output=cfg.complex, motion_plot=figure)
 
 
 def cross_calibration_for(cfg: ReconConfig, raw: RawData | None, fmt: str,
@@ -298,6 +371,28 @@ def _grid(raw: RawData, nd: int) -> tuple[tuple[int, ...], tuple[float, ...], tu
     return tuple(grid), tuple(dv), tuple(rm)
 
 
+def _no_plot_message(cfg: ReconConfig) -> str:
+    why = "motion_correction is false" if not cfg.motion_correction else "no tracking log is given"
+    return f"{cfg.motion_plot}: motion plot not written: {why}, so there is no motion to plot"
+
+
+def _count(n: int, noun: str) -> str:
+    """``1 iteration``, ``2 iterations``."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
+def _volume_label(key: tuple[int, ...], keys: list[tuple[int, ...]], s: int | None, slices: list[Any]) -> str:
+    """What progress and errors call one solve: its slice and the counters (repetition,
+    contrast, phase, set) that vary, 1-based (``"slice 3/10, repetition 2/4"``); ``"volume"``
+    (3D) or ``"slice"`` (one 2D slice) when nothing varies."""
+    parts = [f"slice {slices.index(s) + 1}/{len(slices)}"] if s is not None and len(slices) > 1 else []
+    for i, name in enumerate(("repetition", "contrast", "phase", "set")):
+        values = sorted({k[i] for k in keys})
+        if len(values) > 1:
+            parts.append(f"{name} {values.index(key[i]) + 1}/{len(values)}")
+    return ", ".join(parts) or ("volume" if s is None else "slice")
+
+
 def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *, write: bool = False,
                 progress: Callable[[str, int, int, float], None] | None = None) -> Reconstruction:
     """Reconstruct a dataset described by a validated config.
@@ -311,12 +406,56 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
         Write the NIfTI, its sidecar and (if configured) the motion plot. Without it there are
         no side effects.
     progress : callable, optional
-        ``progress(stage, iteration, total, relative_residual)`` during CG.
+        ``progress(stage, iteration, total, relative_residual)`` during CG, where ``stage``
+        names the volume or slice (``"slice 3/10, repetition 2/4"``, ``"volume"`` when there is
+        one) and ``total`` is the iteration cap; then once more at the end of each solve with
+        ``iteration == total ==`` the iterations it took. Motion-free Cartesian data (masked
+        FFTs, done in one or a few iterations) report only that last call.
 
     Returns
     -------
     Reconstruction
+
+    Notes
+    -----
+    The warnings mocorecon raises about the input while it works (in the reader, the engine
+    or here) are passed on as usual and recorded, once each, in ``stats["warnings"]`` (the
+    sidecar's ``warnings``); warnings the caller's filters ignore or turn into errors are not.
     """
+    notes: list[str] = []
+    with _collect_warnings(notes):
+        result = _reconstruct(config, write=write, progress=progress, notes=notes)
+    result.stats["warnings"] = list(dict.fromkeys(notes))
+    return result
+
+
+_PACKAGE_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@contextlib.contextmanager
+def _collect_warnings(notes: list[str]) -> Iterator[None]:
+    """Append the text of every ``UserWarning`` raised from mocorecon's own modules to
+    ``notes``, once each, and show every warning as before. Entering a fresh
+    ``catch_warnings`` also resets Python's once-per-location memory, so a warning that an
+    earlier run in this process showed (a batch job's) is seen and recorded again."""
+    with warnings.catch_warnings():
+        shown = warnings.showwarning
+
+        def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                 file: Any = None, line: str | None = None) -> None:
+            if issubclass(category, UserWarning) and os.path.abspath(filename).startswith(_PACKAGE_DIR + os.sep):
+                text = str(message)
+                if text not in notes:
+                    notes.append(text)
+            shown(message, category, filename, lineno, file, line)
+
+        warnings.showwarning = show
+        yield
+
+
+def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *, write: bool,
+                 progress: Callable[[str, int, int, float], None] | None, notes: list[str]) -> Reconstruction:
+    """The work of :func:`reconstruct`; ``notes`` collects the sidecar's warnings."""
     if isinstance(config, str | os.PathLike):
         config = load_config(config)
     elif isinstance(config, dict):
@@ -324,7 +463,6 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
     cfg = config
     t_start = time.perf_counter()
     plan = _check_inputs(cfg, write)
-    notes: list[str] = []
 
     # ---- cheap inputs first: the log and the cross-calibration ----------------------------
     log_data = None
@@ -336,10 +474,12 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
             X = cross_calibration_for(cfg, None, log_data.format)  # validated before the k-space
 
     # ---- k-space ----------------------------------------------------------------------------
-    raw = read_ismrmrd(str(cfg.kspace), tick_s=cfg.tick, kspace_sign=cfg.kspace_sign)
+    raw = read_raw(str(cfg.kspace), tick_s=cfg.tick, kspace_sign=cfg.kspace_sign)
     notes += list(raw.warnings)
-    if raw.trajectory.lower() != "cartesian":
-        raise InputError(f"{cfg.kspace}: trajectory {raw.trajectory!r} is not supported yet (Cartesian only)")
+    cartesian = raw.traj is None
+    if cartesian and raw.trajectory.lower() not in ("cartesian", "epi", ""):
+        raise InputError(f"{cfg.kspace}: trajectory {raw.trajectory!r} but no traj stored with the readouts "
+                         "(non-Cartesian data need their per-sample trajectory)")
     nd = 3 if raw.is_3d else 2
     grid, dv, matrix = _grid(raw, nd)
     _check_raw(cfg, raw, nd, grid, use_motion)
@@ -374,8 +514,16 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
     counters = np.stack([raw.repetition, raw.contrast, raw.phase, raw.set], axis=1)
     vol_keys = sorted({tuple(int(v) for v in row) for row in counters})
     slices = sorted(set(raw.slice.tolist())) if nd == 2 else [None]
-    k_all = cartesian_kspace(raw.n_samples, raw.center_sample, raw.e1, raw.e2 if nd == 3 else None,
-                             raw.center_e1, raw.center_e2, raw.encoded_fov_mm)[..., :nd]
+    if cartesian:
+        k_all = cartesian_kspace(raw.n_samples, raw.center_sample, raw.e1, raw.e2 if nd == 3 else None,
+                                 raw.center_e1, raw.center_e2, raw.encoded_fov_mm)[..., :nd]
+    else:  # stored trajectory (radial, spiral, stack-of-stars): units resolved, noted in the sidecar
+        k_all, units = trajectory_kspace(raw.traj, raw.encoded_matrix, raw.encoded_fov_mm,
+                                         units=cfg.trajectory_units, e2=raw.e2 if nd == 3 else None,
+                                         center_e2=raw.center_e2, ndim=nd)
+        notes.append(f"{cfg.kspace}: {raw.trajectory} trajectory, traj read as {units}"
+                     + (" (auto: max |traj| <= 0.5)" if cfg.trajectory_units == "auto" and units == "normalized"
+                        else ""))
     # Samples stored as exact zeros on every coil were not acquired (zero-filled by a converter).
     acquired = torch.from_numpy(np.abs(kspace).max(axis=1) > 0)
     geometry = {s: _slice_geometry(raw, None if s is None else raw.slice == s, str(cfg.kspace)) for s in slices}
@@ -386,7 +534,7 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
     total = len(vol_keys) * len(slices)
     done = 0
     for s in slices:
-        calibration = _calibration(raw, whiten, s, nd)
+        calibration = _calibration(raw, whiten, s, nd) if cartesian else None
         maps_s = None if maps_user is None else centre_pad(
             torch.from_numpy(maps_user[..., s] if nd == 2 else maps_user), grid)
         for vk in vol_keys:
@@ -417,10 +565,13 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
             fallback = _central_samples(kspace, k_all, others, acquired, dv, matrix, cfg.calibration_size) \
                 if maps_s is None else None
             done += 1
-            label = "volume " + ",".join(map(str, vk)) + (f" slice {s}" if s is not None else "")
+            label = _volume_label(vk, vol_keys, s, slices)
+            # motion-free Cartesian data take the masked-FFT path (done in one or a few iterations):
+            # no bar against the iteration cap, only the final line
+            bar = B is not None or raw.traj is not None
 
-            def cb(it: int, x: Tensor, rel: Tensor, label: str = label) -> None:
-                if progress is not None:
+            def cb(it: int, x: Tensor, rel: Tensor, label: str = label, bar: bool = bar) -> None:
+                if progress is not None and bar and it < cfg.iterations:
                     progress(label, it, cfg.iterations, float(rel.max()))
 
             try:
@@ -432,7 +583,7 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
                     callback=cb)
             except InputError as exc:
                 raise InputError(f"{cfg.kspace}: {label}: {exc}") from None
-            if progress is not None and res.stats["iterations"] < cfg.iterations:  # converged early
+            if progress is not None:  # the end of this solve: iteration == total == iterations taken
                 progress(label, res.stats["iterations"], res.stats["iterations"], res.stats["residuals"][-1])
             missing = int((~acquired[rows]).sum())
             img = centre_crop(res.image.cpu(), matrix)
@@ -441,8 +592,8 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
             # complex output follows the file's own convention (conjugated back, DESIGN section 4)
             images[(vk, s)] = torch.conj_physical(img) if raw.kspace_sign == "conjugate" else img
             per_recon.append({"volume": list(vk), "slice": s, "unacquired_samples": missing, **res.stats})
-            log.info("%s: %d/%d done (%d CG iterations, backend %s)", label, done, total,
-                     res.stats["iterations"], res.stats["backend"])
+            log.info("%s: %d/%d done (%s, backend %s)", label, done, total,
+                     _count(res.stats["iterations"], "CG iteration"), res.stats["backend"])
     vol_keys = [vk for vk in vol_keys if all((vk, s) in images for s in slices)]
 
     # ---- assemble (read, phase, slice[, volume]) and the affine ----------------------------
@@ -468,13 +619,14 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
     slice_groups = None if nd == 3 else [[int(slices[j]) for j in g.indices] for g in groups]
 
     wall = time.perf_counter() - t_start
+    # BIDS keys first (GeneratedBy, Sources, the acquisition's parameters from its header), then
+    # mocorecon's own; each fact once (the input paths are in Sources and parameters)
     stats: dict[str, Any] = {
-        "mocorecon_version": __version__,
-        "inputs": {"kspace": str(cfg.kspace), "tracking": str(cfg.tracking) if cfg.tracking else None,
-                   "cross_calibration": (str(cfg.cross_calibration) if isinstance(cfg.cross_calibration, Path)
-                                         else cfg.cross_calibration),
-                   "coil_maps": str(cfg.coil_maps) if cfg.coil_maps else None},
+        "GeneratedBy": generated_by(),
+        "Sources": sources(cfg),
+        **sequence_info(raw.header_xml),
         "parameters": cfg.to_dict(),
+        "software_versions": software_versions(),
         "motion_correction": motion is not None,
         "kspace_sign": raw.kspace_sign,
         "prewhitened": whiten is not None,
@@ -499,7 +651,7 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
             "reference_time_s": motion.t_ref_s,
             "log_span_scanner_s": list(motion.log_span_s),
             "log_format": log_data.format, "log_samples": len(log_data), "log_missing": log_data.n_missing,
-            "cross_calibration": X.tolist(), "clock_offset_s": cfg.clock_offset,
+            "cross_calibration": X.tolist(),
         }
         if nd == 2:
             stats["motion"].update(through)
@@ -508,21 +660,23 @@ def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *
                        f"/ {through['max_through_plane_rotation_deg']:.2f} deg cannot be corrected in 2D")
                 notes.append(msg)
                 warnings.warn(msg, UserWarning, stacklevel=2)
-    result = Reconstruction(image=image, affine=affine_ras(aff_lps), affine_lps=aff_lps, stats=stats)
+    plot = None
+    if cfg.motion_plot is not None and motion is not None:
+        order = np.argsort(raw.time_s)
+        rot, trans = motion_parameters(motion.patient[torch.from_numpy(order)])
+        t0 = float(raw.time_s[order][0])
+        plot = {"times_s": raw.time_s[order] - t0, "rotations_deg": rot, "translations_mm": trans,
+                "t_ref_s": motion.t_ref_s - t0, "title": f"motion (patient frame, LPS) - {Path(cfg.kspace).name}"}
+    elif cfg.motion_plot is not None and write:
+        msg = _no_plot_message(cfg)
+        notes.append(msg)
+        warnings.warn(msg, UserWarning, stacklevel=2)
+    result = Reconstruction(image=image, affine=affine_ras(aff_lps), affine_lps=aff_lps, stats=stats, config=cfg,
+                            _groups=groups_out, _plot=plot)
     if write:  # every output staged, then all renamed (sidecars last), or none: io/outputs.py
         assert plan is not None
-        figure = None
-        if cfg.motion_plot is not None and motion is not None:
-            from ..io.plots import motion_plot_figure
-
-            order = np.argsort(raw.time_s)
-            rot, trans = motion_parameters(motion.patient[torch.from_numpy(order)])
-            t0 = float(raw.time_s[order][0])
-            figure = motion_plot_figure(raw.time_s[order] - t0, rot, trans, t_ref_s=motion.t_ref_s - t0,
-                                        title=f"motion (patient frame, LPS) - {Path(cfg.kspace).name}")
         stats["wall_time_s"] = time.perf_counter() - t_start
-        result.outputs = write_outputs(plan, [(img.numpy(), aff) for img, aff in groups_out], stats,
-                                       complex_output=cfg.complex, motion_plot=figure)
+        result.outputs = result._write(plan, stats, cfg)
     return result
 
 

@@ -668,6 +668,7 @@ def simulate(
     acs_lines: int = 24,
     coil_order: int = 1,
     noise_readouts: bool = True,
+    trajectory: str = "cartesian",
     progress: Callable[[str], None] | None = None,
 ) -> SimulationResult:
     """Write a simulated motion-corrupted GRE data set with its ground truth.
@@ -743,6 +744,11 @@ def simulate(
         Highest harmonic of the coil maps.
     noise_readouts : bool
         Write noise readouts (``ACQ_IS_NOISE_MEASUREMENT``) before the imaging readouts.
+    trajectory : {"cartesian", "radial"}
+        ``radial`` (3D only): a golden-angle kooshball of ``round(pi/2 N^2)`` full spokes
+        (the 3D golden means of Chan et al. 2009), ``2 N`` samples per spoke (twice
+        oversampled along the spoke), one spoke per TR, stored with its ``traj`` in cycles per
+        FOV (``|traj| <= N/2``); encoded and recon FOV equal (``oversampling`` is ignored).
     progress : callable, optional
         Called with one status line per stage.
 
@@ -786,6 +792,13 @@ def simulate(
         raise ConfigError("simulate: tr_s, tick_s, scale and noise_dwell_ratio must be positive and noise_level >= 0")
     if int(acceleration) < 1:
         raise ConfigError(f"simulate: acceleration must be >= 1, got {acceleration}")
+    if trajectory not in ("cartesian", "radial"):
+        raise ConfigError(f"simulate: trajectory must be 'cartesian' or 'radial', got {trajectory!r}")
+    radial = trajectory == "radial"
+    if radial and (dims != 3 or int(acceleration) != 1):
+        raise ConfigError("simulate: trajectory 'radial' is a 3D kooshball (dims 3, no acceleration)")
+    if radial:
+        oversampling = 1
     rot_deg = float(_resolve(max_rotation_deg, "max_rotation_deg", scenario))
     trans_mm = float(_resolve(max_translation_mm, "max_translation_mm", scenario))
     oversampling = int(oversampling)
@@ -803,7 +816,7 @@ def simulate(
     enc_matrix = (N * np.array([oversampling, 1, 1])) if dims == 3 else np.array([N[0] * oversampling, N[1], 1])
     enc_fov = fov * np.array([oversampling, 1, 1])
     recon_matrix_hdr = N if dims == 3 else np.array([N[0], N[1], 1])
-    n_samples = int(enc_matrix[0])
+    n_samples = int(enc_matrix[0]) * (2 if radial else 1)
     center_sample = n_samples // 2
     center_e1, center_e2 = int(N[1] // 2), int(N[2] // 2) if dims == 3 else 0
     lines = np.arange(N[1])
@@ -818,6 +831,10 @@ def simulate(
         e1_grid, s_grid = np.meshgrid(keep_lines, np.arange(n_slices), indexing="ij")  # line outer, slice inner
         e1, slc = e1_grid.reshape(-1), s_grid.reshape(-1)
         e2 = np.zeros_like(e1)
+    if radial:  # golden-angle kooshball: one full spoke per readout
+        n_spokes = int(round(math.pi / 2 * int(N[0]) ** 2))
+        e1, e2, slc = np.arange(n_spokes), np.zeros(n_spokes, np.int64), np.zeros(n_spokes, np.int64)
+        center_e1 = center_e2 = 0
     cal_only = ~(((e1 - center_e1) % R_acc) == 0)  # ACS lines off the undersampling grid
     n_read = e1.size
     stamps = np.round((scan_start_s + np.arange(n_read) * tr_s) / tick_s)
@@ -881,9 +898,22 @@ def simulate(
     nc = int(n_coils)
 
     # k-space positions (rad/mm), own formula
+    traj = None
+    if radial:
+        n = np.arange(n_read)
+        phi1, phi2 = 0.4656, 0.6823  # 3D golden means
+        cz = np.modf(n * phi1)[0]
+        az = 2 * math.pi * np.modf(n * phi2)[0]
+        sz = np.sqrt(1 - cz**2)
+        direction = np.stack([sz * np.cos(az), sz * np.sin(az), cz], axis=1)  # (R, 3)
+        radius = (np.arange(n_samples) - center_sample) / 2.0  # cycles per FOV, |r| <= N/2
+        traj = direction[:, None, :] * radius[None, :, None] * (np.asarray(N) / N[0])[None, None, :]
+        k = 2 * math.pi * traj / enc_fov[None, None, :]
     ro = nm.cartesian_k(np.arange(n_samples), center_sample, enc_fov[0])
     k1 = nm.cartesian_k(e1, center_e1, enc_fov[1])
-    if dims == 3:
+    if radial:
+        pass
+    elif dims == 3:
         k2 = nm.cartesian_k(e2, center_e2, enc_fov[2])
         k = np.stack(np.broadcast_arrays(ro[None, :], k1[:, None], k2[:, None]), axis=-1)  # (R, S, 3)
     else:
@@ -972,9 +1002,10 @@ def simulate(
             calib_e2=e2[cal_only] if calib is not None else None,
             calib_slice=slc[cal_only] if calib is not None else None,
             calib_time_s=t_read[cal_only] if calib is not None else None,
-            e1_limits=(0, int(N[1]) - 1), e2_limits=(0, int(N[2]) - 1 if dims == 3 else 0),
-            slice_limits=(0, n_slices - 1),
-            vendor=vendor, patient_position="HFS", trajectory="cartesian",
+            e1_limits=(0, int(n_read - 1 if radial else N[1] - 1)),
+            e2_limits=(0, 0 if (radial or dims == 2) else int(N[2]) - 1),
+            slice_limits=(0, n_slices - 1), traj=traj[img].astype(np.float32) if radial else None,
+            vendor=vendor, patient_position="HFS", trajectory=trajectory,
             kspace_sign="conjugate" if siemens else "ismrmrd", tick_s=tick_s, header_xml=header,
             sample_time_us=_DWELL_US, noise_sample_time_us=_DWELL_US * noise_dwell_ratio,
         )
@@ -991,7 +1022,7 @@ def simulate(
         aff = nm.affine_lps(geo.read, geo.phase, geo.slice, geo.position, dv, np.array([N[0], N[1], n_slices]))
         planes = [bandlimited_truth(o, (int(N[0]), int(N[1])), (float(dv[0]), float(dv[1]))) for o in objs_2d]
         truth = np.stack(planes, axis=2)
-    truth_path = write_nifti(out / "truth.nii.gz", truth, aff, sidecar={
+    truth_path = write_nifti(out / "truth.nii.gz", truth, affine_lps=aff, sidecar={
         "description": "analytic Shepp-Logan phantom in its reference pose, band-limited to the recon grid's "
                        "k-space (mocorecon simulate)",
         "scenario": scenario, "motion_profile": profile, "phantom_scale": ph_scale,
@@ -1006,12 +1037,14 @@ def simulate(
                motion_patient_analytic=A_analytic, patient_from_device=X,
                logical_from_patient=S0, affine_lps=aff, e1=e1, e2=e2, slice=slc, calibration_only=cal_only)
 
-    common: dict[str, Any] = {"tick": float(tick_s), "iterations": 15, "lambda": 0.001}
+    # non-Cartesian data: density-compensated CG needs a stronger relative lambda (README)
+    lam = 0.1 if radial else 0.001
+    common: dict[str, Any] = {"tick": float(tick_s), "iterations": 15, "lambda": lam}
     recon_cfg: dict[str, Any] = {
         "kspace": kspace_path.name, "tracking": track_path.name,
         "tracking_format": tracking_format, "cross_calibration": xcal_path.name,
         "clock_offset": float(clock_offset_s), "tick": float(tick_s), "output": "recon.nii.gz",
-        "iterations": 15, "lambda": 0.001,
+        "iterations": 15, "lambda": lam,
     }
     if profile == "two_positions":
         recon_cfg["reference_time"] = float(t_ref)

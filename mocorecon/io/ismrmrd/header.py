@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from typing import Any
@@ -302,3 +303,96 @@ def _header_xml(raw: RawData) -> str:
                              f"position ({', '.join(PATIENT_POSITIONS)})")
         _set(_ensure(root, "measurementInformation"), "patientPosition", raw.patient_position)
     return '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode")
+
+
+# ============================================================================ sequence (BIDS)
+_DATE = re.compile(r"^(\d{4})-?(\d{2})-?(\d{2})")
+_TIME = re.compile(r"^(\d{2}):?(\d{2}):?(\d{2})(\.\d+)?")
+
+
+def _numbers(root: ET.Element, parent: str, name: str) -> list[float]:
+    """Every finite number stored as ``parent/name`` (ISMRMRD repeats TR, TE, ... per contrast)."""
+    node = _find(root, parent)
+    out: list[float] = []
+    for c in node if node is not None else ():
+        if _local(c.tag) != name or c.text is None:
+            continue
+        try:
+            v = float(c.text.strip())
+        except ValueError:
+            continue
+        if math.isfinite(v):
+            out.append(v)
+    return out
+
+
+def _one_or_list(values: list[float]) -> float | list[float] | None:
+    if not values:
+        return None
+    return values[0] if all(v == values[0] for v in values) else values
+
+
+def _datetime(date: str | None, time_: str | None) -> str | None:
+    if date is None:
+        return None
+    d = _DATE.match(date)
+    if d is None:
+        return None
+    text = f"{d[1]}-{d[2]}-{d[3]}"
+    t = _TIME.match(time_) if time_ is not None else None
+    return text + (f"T{t[1]}:{t[2]}:{t[3]}{t[4] or ''}" if t is not None else "T00:00:00")
+
+
+def sequence_info(xml_text: str) -> dict[str, Any]:
+    """Acquisition parameters of an ISMRMRD XML header under their BIDS names and units.
+
+    Only fields present in the header are returned (an empty dict for a header that does
+    not parse):
+
+    - ``Manufacturer``, ``ManufacturersModelName``: ``acquisitionSystemInformation.systemVendor``,
+      ``.systemModel``;
+    - ``MagneticFieldStrength`` (T): ``acquisitionSystemInformation.systemFieldStrength_T``;
+    - ``RepetitionTime``, ``EchoTime``, ``InversionTime`` (s, from ms):
+      ``sequenceParameters.TR``, ``.TE``, ``.TI``;
+    - ``FlipAngle`` (deg): ``sequenceParameters.flipAngle_deg``;
+    - ``ProtocolName``: ``measurementInformation.protocolName``;
+    - ``AcquisitionDateTime`` (``YYYY-MM-DDThh:mm:ss[.ffffff]``, no time zone):
+      ``measurementInformation.seriesDate`` and ``.seriesTime``, else
+      ``studyInformation.studyDate`` and ``.studyTime``.
+
+    A parameter the header repeats (ISMRMRD stores one TR, TE, ... per contrast) is a number
+    when every value is the same and a list, in header order, otherwise.
+
+    >>> sequence_info('<ismrmrdHeader><sequenceParameters><TR>10</TR><TE>2.5</TE><TE>5</TE>'
+    ...               '</sequenceParameters></ismrmrdHeader>')
+    {'RepetitionTime': 0.01, 'EchoTime': [0.0025, 0.005]}
+    """
+    try:
+        root = ET.fromstring(xml_text)
+    except (ET.ParseError, TypeError, ValueError):
+        return {}
+    out: dict[str, Any] = {}
+    asi = "acquisitionSystemInformation"
+    for key, path in (("Manufacturer", f"{asi}.systemVendor"), ("ManufacturersModelName", f"{asi}.systemModel")):
+        text = _text(root, path)
+        if text is not None:
+            out[key] = text
+    field_t = _one_or_list(_numbers(root, asi, "systemFieldStrength_T"))
+    if field_t is not None:
+        out["MagneticFieldStrength"] = field_t
+    for key, name in (("RepetitionTime", "TR"), ("EchoTime", "TE"), ("InversionTime", "TI")):
+        v = _one_or_list([round(x * 1e-3, 12) for x in _numbers(root, "sequenceParameters", name)])
+        if v is not None:
+            out[key] = v
+    flip = _one_or_list(_numbers(root, "sequenceParameters", "flipAngle_deg"))
+    if flip is not None:
+        out["FlipAngle"] = flip
+    protocol = _text(root, "measurementInformation.protocolName")
+    if protocol is not None:
+        out["ProtocolName"] = protocol
+    mi, si = "measurementInformation", "studyInformation"
+    when = (_datetime(_text(root, f"{mi}.seriesDate"), _text(root, f"{mi}.seriesTime"))
+            or _datetime(_text(root, f"{si}.studyDate"), _text(root, f"{si}.studyTime")))
+    if when is not None:
+        out["AcquisitionDateTime"] = when
+    return out
