@@ -342,7 +342,7 @@ def test_validate_quick_passes(capsys) -> None:
 
     assert main(["validate", "--quick", "-q"]) == 0
     out = capsys.readouterr().out
-    assert "5/5 scenarios passed" in out
+    assert "6/6 scenarios passed" in out
     for name in ("moderate", "multislice", "siemens", "scale", "kooshball", "r2_acs"):
         assert name in out
 
