@@ -62,6 +62,9 @@ class ReconOptions:
         CG iteration cap (>= 1).
     tolerance : float
         CG stop on the relative residual (> 0).
+    image_tolerance : float or None
+        CG stop when the image is estimated to be within this fraction of where more
+        iterations would take it (default 1%; None or 0: off). See :func:`mocorecon.solvers.cg`.
     backend : str
         NUFFT backend: ``auto`` (fastest available), ``finufft``, ``cufinufft``, ``torchkbnufft``.
     coil_mode : str
@@ -90,8 +93,9 @@ class ReconOptions:
     """
 
     lam: float = 1e-3
-    max_iterations: int = 30
+    max_iterations: int = 100
     tolerance: float = 1e-6
+    image_tolerance: float | None = 0.01
     backend: str = "auto"
     coil_mode: str = "auto"
     coil_maps_method: str = "auto"
@@ -267,11 +271,13 @@ def reconstruct_samples(
         More calibration samples in the same units as ``kspace`` (nominal positions in
         rad/voxel), used for ESPIRiT when they enlarge the fully sampled region (other
         repetitions of an interleaved acquisition).
-    whitening : Tensor or ndarray (C, C), optional
-        The coil whitening ``W = L^-1`` already applied to ``kspace`` (and to user maps).
-        Maps estimated from the data are then normalised to unit root-sum-of-squares in the
-        receiver's own coil space (``sum_c |(L C)_c|^2 = 1``) and whitened, so the image
-        intensity is the same with or without whitening; only the noise weighting changes.
+    whitening : Tensor or ndarray (V, C), optional
+        The coil transform already applied to ``kspace`` (and to user maps): the whitening
+        ``W = L^-1``, possibly followed by coil compression (``U^H W``, V <= C virtual coils).
+        Maps estimated from the data are normalised to unit root-sum-of-squares in the
+        receiver's own coil space (``sum_c |(W^+ C)_c|^2 = 1``, ``W^+`` the pseudo-inverse)
+        and transformed back, so the image intensity is the same with or without whitening
+        or compression; only the noise weighting changes.
     recon_matrix : tuple of int, optional
         The matrix the output is cropped to (``matrix`` spans the encoded FOV, which is larger
         with oversampling); ``calibration_size`` counts its lines. Default ``matrix``.
@@ -365,7 +371,7 @@ def reconstruct_samples(
                 est.info["calibration_readouts"] = "all (motion-blurred)"
         maps_scanner, support = est.maps, est.mask
         if W is not None:  # to the receiver's own coil space, unit root-sum-of-squares there
-            maps_scanner = normalize_maps(torch.einsum("ij,j...->i...", torch.linalg.inv(W), maps_scanner),
+            maps_scanner = normalize_maps(torch.einsum("ij,j...->i...", torch.linalg.pinv(W), maps_scanner),
                                           support)
         frame = "scanner"
         map_info = {"method": est.method, **est.info}
@@ -431,7 +437,7 @@ def reconstruct_samples(
 
     t3 = time.perf_counter()
     res = cg(lambda x: normal(x) + lam_abs * x, rhs, max_iterations=opt.max_iterations,
-             tolerance=opt.tolerance, callback=callback)
+             tolerance=opt.tolerance, image_tolerance=opt.image_tolerance or None, callback=callback)
     if dev.type == "cuda":  # pragma: no cover
         torch.cuda.synchronize()
     timings["cg_s"] = time.perf_counter() - t3

@@ -99,8 +99,9 @@ class ReconConfig:
     reference_time: float | None = None
     out_of_range: str = "error"
     motion_correction: bool = True
-    iterations: int = 30
+    iterations: int = 100
     tolerance: float = 1e-6
+    image_tolerance: float = 0.01
     lambda_: float = 1e-3
     backend: str = "auto"
     device: str = "cpu"
@@ -111,6 +112,8 @@ class ReconConfig:
     coil_maps_frame: str = "scanner"
     kspace_sign: str = "auto"
     trajectory_units: str = "auto"
+    virtual_coils: int = 0
+    coil_compression: float = 0.0
     prewhiten: bool = True
     complex: bool = False
     motion_plot: Path | None = None
@@ -142,10 +145,10 @@ _FIELDS = {f.name: f for f in dataclasses.fields(ReconConfig) if f.name not in _
 CONFIG_KEYS = tuple(_yaml_key(n) for n in _FIELDS)
 _PATH_KEYS = {"kspace", "output", "tracking", "coil_maps", "motion_plot"}
 _BOOL_KEYS = {"motion_correction", "prewhiten", "complex"}
-_INT_KEYS = {"iterations", "max_states", "calibration_size"}
+_INT_KEYS = {"iterations", "max_states", "calibration_size", "virtual_coils"}
 #: Smallest allowed value of each integer key.
-_INT_MIN = {"iterations": 1, "max_states": 1, "calibration_size": 0}
-_FLOAT_KEYS = {"clock_offset", "tick", "tolerance", "lambda"}
+_INT_MIN = {"iterations": 1, "max_states": 1, "calibration_size": 0, "virtual_coils": 0}
+_FLOAT_KEYS = {"clock_offset", "tick", "tolerance", "lambda", "coil_compression", "image_tolerance"}
 #: The word that states an identity cross-calibration explicitly.
 IDENTITY = "identity"
 
@@ -234,6 +237,10 @@ def _check(key: str, value: Any, where: str, base: Path | None) -> Any:
             raise bad("a number > 0")
         if key == "lambda" and value < 0:
             raise bad("a number >= 0")
+        if key == "image_tolerance" and value < 0:
+            raise bad("a number >= 0 (0: off)")
+        if key == "coil_compression" and not 0 <= value <= 1:
+            raise bad("a fraction of the energy in [0, 1] (0: off)")
         return float(value)
     if key == "reference_time":
         if value is None or value == "first_readout":

@@ -271,6 +271,37 @@ def _prewhiten(raw: RawData) -> tuple[np.ndarray, np.ndarray | None, float]:
     return y.numpy(), Linv.to(torch.complex64).numpy(), noise_rms
 
 
+def _compress_coils(kspace: np.ndarray, cfg: ReconConfig) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
+    """SVD coil compression (Buehrer 2007, Huang 2008) of (whitened) k-space (R, C, S).
+
+    The coil covariance of all samples, ``sum y y^H``, is eigen-decomposed (float64); the
+    ``virtual_coils`` strongest eigenvectors, or the fewest that keep ``coil_compression`` of
+    the energy, form ``U`` (C, V) and the data become ``U^H y``. It is one linear map over
+    coils for every sample, so it is exact under motion; calibration data and maps take the
+    same map. Returns the compressed k-space, ``U^H`` (None when off) and the sidecar entry."""
+    C = kspace.shape[1]
+    want_n, want_e = int(cfg.virtual_coils or 0), float(cfg.coil_compression or 0.0)
+    if (want_n <= 0 and want_e <= 0) or C <= 1:
+        return kspace, None, {}
+    y = torch.from_numpy(kspace)
+    cov = torch.zeros(C, C, dtype=torch.complex128)
+    for r0 in range(0, y.shape[0], 256):  # chunked: bounded memory
+        blk = y[r0:r0 + 256].to(torch.complex128).permute(1, 0, 2).reshape(C, -1)
+        cov += blk @ blk.conj().T
+    evals, evecs = torch.linalg.eigh(cov)
+    evals, evecs = evals.flip(0).clamp_min(0), evecs.flip(1)
+    frac = torch.cumsum(evals, 0) / evals.sum().clamp_min(1e-300)
+    if want_n > 0:
+        n = min(want_n, C)
+    else:
+        n = int(torch.searchsorted(frac, torch.tensor([min(want_e, 1.0)], dtype=frac.dtype)).item()) + 1
+        n = min(max(n, 1), C)
+    Uh = evecs[:, :n].conj().T.to(torch.complex64)  # (V, C)
+    out = torch.einsum("vc,rcs->rvs", Uh, y).numpy()
+    return out, Uh.numpy(), {"coil_compression": {"physical_coils": C, "virtual_coils": n,
+                                                  "energy_retained": float(frac[n - 1])}}
+
+
 def _load_maps(cfg: ReconConfig, raw: RawData, nd: int, matrix: tuple[int, ...],
                whiten: np.ndarray | None) -> np.ndarray | None:
     """User coil maps, ``(C, *matrix)`` in 3D or ``(C, N0, N1, n_slices)`` in 2D (slices in
@@ -502,9 +533,14 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
                                     clock_offset_s=cfg.clock_offset, reference_time_s=motion.t_ref_s,
                                     out_of_range="clamp", source=str(cfg.tracking))
     kspace, whiten, noise_rms = _prewhiten(raw) if cfg.prewhiten else (raw.kspace, None, 1.0)
+    prewhitened = whiten is not None
+    kspace, compress, compression = _compress_coils(kspace, cfg)
+    if compress is not None:  # one coil transform for data, calibration and maps: U^H W
+        whiten = compress if whiten is None else (compress @ whiten).astype(np.complex64)
     maps_user = _load_maps(cfg, raw, nd, matrix, whiten)
 
     opt = ReconOptions(lam=cfg.lambda_, max_iterations=cfg.iterations, tolerance=cfg.tolerance,
+                       image_tolerance=cfg.image_tolerance or None,
                        backend=cfg.backend, coil_mode=cfg.coil_mode, max_states=cfg.max_states,
                        calibration_size=cfg.calibration_size, device=cfg.device,
                        coil_maps_method=cfg.coil_maps_method)
@@ -587,7 +623,7 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
                 progress(label, res.stats["iterations"], res.stats["iterations"], res.stats["residuals"][-1])
             missing = int((~acquired[rows]).sum())
             img = centre_crop(res.image.cpu(), matrix)
-            if whiten is not None:  # SNR units: the image no longer depends on the file's scale
+            if prewhitened:  # SNR units: the image no longer depends on the file's scale
                 img = (img.to(torch.complex128) / noise_rms).to(img.dtype)
             # complex output follows the file's own convention (conjugated back, DESIGN section 4)
             images[(vk, s)] = torch.conj_physical(img) if raw.kspace_sign == "conjugate" else img
@@ -629,8 +665,9 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
         "software_versions": software_versions(),
         "motion_correction": motion is not None,
         "kspace_sign": raw.kspace_sign,
-        "prewhitened": whiten is not None,
-        "image_units": "snr (noise standard deviation of one coil sample = 1)" if whiten is not None
+        "prewhitened": prewhitened,
+        **compression,
+        "image_units": "snr (noise standard deviation of one coil sample = 1)" if prewhitened
         else "data (the file's k-space units)",
         "matrix": list(matrix), "solve_grid": list(grid), "voxel_size_mm": list(dv),
         "dropped_samples": int(sum(r["dropped_samples"] for r in per_recon)),

@@ -3,7 +3,9 @@
 Scale-safe: the system is solved for ``b / ||b||`` (norms computed overflow-safely) and the
 solution scaled back, so right-hand sides of any magnitude neither overflow nor underflow
 float32 dot products. It stops at ``max_iterations``, when every relative residual is below
-``tolerance``, or when a residual has not decreased over ``stall_iterations`` iterations.
+``tolerance``, when a residual has not decreased over ``stall_iterations`` iterations, or
+(``image_tolerance``) when the image is estimated to be within that fraction of where more
+iterations would take it.
 """
 
 from __future__ import annotations
@@ -45,6 +47,10 @@ class CGResult:
         return hist.tolist()
 
 
+#: Slowest tail convergence assumed by the ``image_tolerance`` rule (per iteration).
+_RHO_FLOOR = 0.95
+
+
 def _dot(a: Tensor, b: Tensor, dims: tuple[int, ...]) -> Tensor:
     return (a.conj() * b).sum(dim=dims)
 
@@ -60,7 +66,7 @@ def _norm(a: Tensor, dims: tuple[int, ...]) -> Tensor:
 
 def cg(normal_op: Callable[[Tensor], Tensor], rhs: Tensor, *, x0: Tensor | None = None,
        max_iterations: int = 30, tolerance: float = 1e-6, batch_ndim: int = 0,
-       stall_iterations: int = 10,
+       stall_iterations: int = 10, image_tolerance: float | None = None,
        callback: Callable[[int, Tensor, Tensor], None] | None = None) -> CGResult:
     """Solve ``A x = b`` for Hermitian positive-definite ``A`` by conjugate gradients.
 
@@ -79,6 +85,15 @@ def cg(normal_op: Callable[[Tensor], Tensor], rhs: Tensor, *, x0: Tensor | None 
     batch_ndim : int
         Number of leading batch axes. Each system gets its own step sizes and stops
         updating once converged.
+    image_tolerance : float, optional
+        Also stop a system when its image is estimated to be within this relative distance
+        of where more iterations would take it: with update norms ``u_k = |alpha_k| ||p_k||``
+        shrinking by ``rho`` per iteration (the geometric mean of the last five ratios, but
+        at least :data:`_RHO_FLOOR`: CG's tail converges slowly, long after the first fast
+        iterations), the remaining change is ``u_k rho / (1 - rho)``; the system stops when
+        that is below ``image_tolerance * ||x_k||`` (from the fifth iteration on). Measured
+        against 100-iteration references on five validation scenarios, ``0.01`` stops
+        within 0.44-0.76% of them (README, "Stopping rule").
     stall_iterations : int
         A system also stops when the best residual of the last ``stall_iterations``
         iterations is no better than the best before them (checked from iteration
@@ -112,6 +127,7 @@ def cg(normal_op: Callable[[Tensor], Tensor], rhs: Tensor, *, x0: Tensor | None 
     rel = torch.sqrt(rs) / b_norm
     residuals = [rel.detach()]
     active = (rel > tolerance) & (beta > 0)
+    updates: list[Tensor] = []
     it = 0
     while it < max_iterations and bool(active.any()):
         Ap = normal_op(p)
@@ -119,6 +135,8 @@ def cg(normal_op: Callable[[Tensor], Tensor], rhs: Tensor, *, x0: Tensor | None 
         alpha = torch.where(active & (pAp > 0), rs / torch.where(pAp > 0, pAp, torch.ones_like(pAp)),
                             torch.zeros_like(rs))
         x = x + expand(alpha).to(x.dtype) * p
+        if image_tolerance is not None:
+            updates.append(alpha.abs() * _norm(p, dims))
         r = r - expand(alpha).to(r.dtype) * Ap
         rs_new = _dot(r, r, dims).real
         beta_cg = torch.where(active, rs_new / torch.where(rs > 0, rs, torch.ones_like(rs)),
@@ -131,7 +149,14 @@ def cg(normal_op: Callable[[Tensor], Tensor], rhs: Tensor, *, x0: Tensor | None 
         if it + 1 >= 2 * stall_iterations:  # the last window's best is no better than before it
             hist = torch.stack(residuals)
             stalled = hist[-stall_iterations:].amin(0) >= hist[:-stall_iterations].amin(0)
-        active = active & (rel > tolerance) & ~stalled & (pAp > 0)
+        done = torch.zeros_like(active)
+        if image_tolerance is not None and len(updates) >= 5:
+            u = torch.stack(updates[-6:])  # (<= 6, *batch)
+            ratios = (u[1:] / u[:-1].clamp_min(1e-300)).clamp(1e-6, 0.999)
+            rho = torch.exp(torch.log(ratios).mean(0)).clamp_min(_RHO_FLOOR)
+            remaining = u[-1] * rho / (1 - rho)
+            done = remaining <= image_tolerance * _norm(x, dims)
+        active = active & (rel > tolerance) & ~stalled & (pAp > 0) & ~done
         it += 1
         if callback is not None:
             callback(it, unscale(x), rel)
