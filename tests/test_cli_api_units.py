@@ -24,7 +24,7 @@ from mocorecon.io.ismrmrd.header import sequence_info
 from mocorecon.io.nifti import LPS_TO_RAS, affine_lps, nifti_image, write_nifti
 from mocorecon.io.plots import comparison_figure, plane_names
 from mocorecon.options import COIL_MAP_METHODS
-from mocorecon.pipeline.config import CONFIG_KEYS, BatchJob
+from mocorecon.pipeline.config import CONFIG_KEYS, BatchJob, ReconConfig
 from mocorecon.pipeline.run import _volume_label
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -50,10 +50,11 @@ def test_recon_help_shows_defaults_metavars_and_the_new_flags(capsys: pytest.Cap
     assert rc == 0
     assert "--lambda LAMBDA " in out and "LAMBDA_" not in out
     text = " ".join(out.split("positional arguments:", 1)[1].split())  # the option list; argparse wraps lines
-    for flag, default in (("--iterations N", "(default: 30)"), ("--tolerance T", "(default: 1e-06)"),
-                          ("--max-states N", "(default: 4)"), ("--calibration-size N", "(default: 24)"),
-                          ("--tick S", "(default: 0.0025)")):
-        assert flag in text and default in text.split(flag, 1)[1][:200], flag
+    defaults = ReconConfig(kspace=Path("k.h5"))  # the help's defaults are the config's
+    for flag, key in (("--iterations N", "iterations"), ("--tolerance T", "tolerance"),
+                      ("--max-states N", "max_states"), ("--calibration-size N", "calibration_size"),
+                      ("--tick S", "tick"), ("--image-tolerance F", "image_tolerance")):
+        assert flag in text and f"(default: {getattr(defaults, key)})" in text.split(flag, 1)[1][:300], flag
     assert "--no-prewhiten" in text
     assert "--coil-maps-method {" + ",".join(COIL_MAP_METHODS) + "}" in text
     rc, out, _ = _run(["info", "--help"], capsys)
@@ -68,7 +69,8 @@ def test_every_config_key_has_a_recon_flag() -> None:
               "--trajectory-units": "normalized", "--iterations": "3", "--tolerance": "1e-4", "--lambda": "0.1",
               "--device": "cpu", "--backend": "finufft", "--coil-mode": "static", "--max-states": "2",
               "--coil-maps": "c.npy", "--coil-maps-frame": "reference", "--coil-maps-method": "walsh",
-              "--calibration-size": "16", "--out": "o.nii", "--motion-plot": "m.png"}
+              "--calibration-size": "16", "--out": "o.nii", "--motion-plot": "m.png", "--image-tolerance": "0.02",
+              "--virtual-coils": "4", "--coil-compression": "0.95"}
     argv = ["recon"] + [x for kv in values.items() for x in kv]
     argv += ["--no-prewhiten", "--no-motion-correction", "--complex", "--clamp"]
     args = cli._get_parser().parse_args(argv)

@@ -77,7 +77,8 @@ def test_2d_rotation_translation_per_shot(case_2d: dict) -> None:
     assert e_unc > 3 * e_cor, (e_unc, e_cor)
     assert corr.stats["dropped_samples"] > 0
     assert corr.stats["backend"] in ("finufft", "torchkbnufft")
-    assert corr.stats["iterations"] == 40 and len(corr.stats["residuals"]) == 41
+    # the default stop (image within 1% of where more iterations would take it) came first
+    assert 5 <= corr.stats["iterations"] <= 40 and len(corr.stats["residuals"]) == corr.stats["iterations"] + 1
     assert set(corr.stats["timings_s"]) >= {"coil_maps_s", "operator_and_rhs_s", "cg_s", "total_s"}
 
 

@@ -140,7 +140,7 @@ def test_log_without_cross_calibration_is_a_usage_error(dataset: Path, tmp_path:
     def no_read(*args: object, **kwargs: object) -> None:
         raise AssertionError("the k-space was read before the missing cross-calibration was noticed")
 
-    monkeypatch.setattr(run, "read_ismrmrd", no_read)
+    monkeypatch.setattr(run, "read_raw", no_read)
     rc, err = one_line_error(["recon", "--kspace", dataset / "kspace.h5", "--tracking", log,
                               "--out", tmp_path / "o.nii.gz"], capsys)
     assert rc == 2 and "cross_calibration" in err and "identity" in err

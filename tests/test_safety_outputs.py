@@ -139,7 +139,7 @@ def test_destination_checks_before_the_solve(data: Path, tmp_path: Path, capsys:
     def no_read(*args: object, **kwargs: object) -> None:
         raise AssertionError("the k-space was read before the outputs were checked")
 
-    monkeypatch.setattr(run, "read_ismrmrd", no_read)
+    monkeypatch.setattr(run, "read_raw", no_read)
     (tmp_path / "dir.nii.gz").mkdir()
     rc, err = one_line_error(_recon(data, "--out", tmp_path / "dir.nii.gz"), capsys)
     assert rc == 2 and "existing folder" in err

@@ -164,6 +164,7 @@ _FLAG_KEYS = {
     "tick": "tick", "kspace_sign": "kspace_sign", "trajectory_units": "trajectory_units",
     "motion_plot": "motion_plot", "coil_maps": "coil_maps", "coil_maps_method": "coil_maps_method",
     "coil_maps_frame": "coil_maps_frame", "calibration_size": "calibration_size",
+    "image_tolerance": "image_tolerance", "virtual_coils": "virtual_coils", "coil_compression": "coil_compression",
 }
 #: ``recon`` switch (argparse dest) -> (config key, value it sets).
 _SWITCHES = {
@@ -225,6 +226,9 @@ def _recon_parser(sub: Any) -> argparse.ArgumentParser:
     g.add_argument("--no-motion-correction", action="store_true", help="ignore the motion log")
     g.add_argument("--iterations", type=int, metavar="N", help=f"CG iteration cap {d('iterations')}")
     g.add_argument("--tolerance", type=float, metavar="T", help=f"CG relative-residual stop {d('tolerance')}")
+    g.add_argument("--image-tolerance", type=float, metavar="F",
+                   help=f"stop CG when the image is estimated within this fraction of where more iterations "
+                        f"would take it; 0: off {d('image_tolerance')}")
     g.add_argument("--lambda", dest="lambda_", type=float, metavar="LAMBDA",
                    help=f"Tikhonov weight, relative to the diagonal of E^H E {d('lambda')}")
     g.add_argument("--device", choices=DEVICES, help=f"torch device {d('device')}")
@@ -241,6 +245,11 @@ def _recon_parser(sub: Any) -> argparse.ArgumentParser:
                         "is fully sampled, else Walsh")
     g.add_argument("--calibration-size", type=int, metavar="N",
                    help=f"central k-space lines for the coil maps {d('calibration_size')}")
+    g.add_argument("--virtual-coils", type=int, metavar="N",
+                   help=f"SVD coil compression to N virtual coils; 0: off {d('virtual_coils')}")
+    g.add_argument("--coil-compression", type=float, metavar="F",
+                   help=f"SVD coil compression to the fewest virtual coils that keep this fraction of the "
+                        f"energy; 0: off {d('coil_compression')}")
     g = p.add_argument_group("outputs")
     g.add_argument("--out", metavar="FILE", help="output NIfTI, .nii or .nii.gz (default: recon.nii.gz next to "
                    "the config, or in the current folder)")

@@ -26,7 +26,7 @@ from torch import Tensor
 from ..errors import ConfigError, InputError
 from .base import LinearOperator
 
-__all__ = ["NUFFT", "available_backends", "resolve_backend", "BACKENDS"]
+__all__ = ["NUFFT", "available_backends", "nufft_forward", "resolve_backend", "BACKENDS"]
 
 from ..options import BACKENDS
 
@@ -256,3 +256,48 @@ class NUFFT(LinearOperator):
 
     def extra_repr(self) -> str:
         return f"im_size={self.im_size}, n_samples={self.n_samples}, backend={self.backend!r}"
+
+
+class _ForwardInPositions(torch.autograd.Function):
+    """``y = F(omega) x``, differentiable in ``x`` and in the sample positions ``omega``.
+
+    ``dy_j / d omega_{d,j} = sum_n x[n] (-i u_d[n]) exp(-i omega_j . u[n])``: the NUFFT of
+    ``x (-i u_d)`` with ``u = n - N//2`` (voxels). For a real loss and PyTorch's complex
+    gradient ``g``, the positions' gradient is ``Re(conj(g) dy/domega)`` summed over the batch.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, omega: Tensor, nufft: NUFFT) -> Tensor:  # type: ignore[override]
+        ctx.nufft = nufft
+        ctx.save_for_backward(x.detach())
+        return nufft.forward(x.detach())
+
+    @staticmethod
+    def backward(ctx: Any, g: Tensor) -> tuple[Tensor | None, Tensor | None, None]:  # type: ignore[override]
+        (x,) = ctx.saved_tensors
+        nufft: NUFFT = ctx.nufft
+        gx = nufft.adjoint(g) if ctx.needs_input_grad[0] else None
+        gw = None
+        if ctx.needs_input_grad[1]:
+            nd = len(nufft.im_size)
+            axes = [torch.arange(n, dtype=x.real.dtype, device=x.device) - n // 2 for n in nufft.im_size]
+            grads = []
+            for d in range(nd):
+                shape = [1] * nd
+                shape[d] = nufft.im_size[d]
+                u = axes[d].reshape(shape)
+                dy = nufft.forward(x * (-1j * u).to(x.dtype))  # (..., K)
+                grads.append((g.conj() * dy).real.reshape(-1, dy.shape[-1]).sum(0))
+            gw = torch.stack(grads).to(torch.float64)
+        return gx, gw, None
+
+
+def nufft_forward(x: Tensor, omega: Tensor, *, backend: str = "auto", eps: float = 1e-6) -> Tensor:
+    """Type-2 NUFFT ``x (..., *N) -> (..., K)`` at positions ``omega`` (ndim, K) rad/voxel,
+    differentiable in both (the positions' derivative is a NUFFT of ``x (-i u)``); the
+    motion-refinement path (:mod:`mocorecon.refine`) uses it. Same semantics as
+    :class:`NUFFT`."""
+    im_size = tuple(x.shape[x.ndim - omega.shape[0]:])
+    dtype = x.dtype if x.is_complex() else torch.complex64
+    op = NUFFT(im_size, omega.detach(), backend=backend, eps=eps, dtype=dtype)
+    return _ForwardInPositions.apply(x.to(dtype), omega, op)

@@ -114,6 +114,8 @@ class ReconConfig:
     trajectory_units: str = "auto"
     virtual_coils: int = 0
     coil_compression: float = 0.0
+    refine: list[str] = field(default_factory=list)
+    refined_calibration_out: Path | None = None
     prewhiten: bool = True
     complex: bool = False
     motion_plot: Path | None = None
@@ -143,7 +145,7 @@ def _field_name(key: str) -> str:
 _NOT_KEYS = ("source", "config_file")
 _FIELDS = {f.name: f for f in dataclasses.fields(ReconConfig) if f.name not in _NOT_KEYS}
 CONFIG_KEYS = tuple(_yaml_key(n) for n in _FIELDS)
-_PATH_KEYS = {"kspace", "output", "tracking", "coil_maps", "motion_plot"}
+_PATH_KEYS = {"kspace", "output", "tracking", "coil_maps", "motion_plot", "refined_calibration_out"}
 _BOOL_KEYS = {"motion_correction", "prewhiten", "complex"}
 _INT_KEYS = {"iterations", "max_states", "calibration_size", "virtual_coils"}
 #: Smallest allowed value of each integer key.
@@ -242,6 +244,15 @@ def _check(key: str, value: Any, where: str, base: Path | None) -> Any:
         if key == "coil_compression" and not 0 <= value <= 1:
             raise bad("a fraction of the energy in [0, 1] (0: off)")
         return float(value)
+    if key == "refine":
+        items = value.split(",") if isinstance(value, str) else value
+        if not isinstance(items, list) or not all(isinstance(v, str) for v in items):
+            raise bad("a list (or comma-separated string) of clock_offset, cross_calibration")
+        items = [v.strip().lower() for v in items if v.strip()]
+        unknown = [v for v in items if v not in ("clock_offset", "cross_calibration")]
+        if unknown:
+            raise bad(f"clock_offset and/or cross_calibration, not {', '.join(unknown)}")
+        return list(dict.fromkeys(items))
     if key == "reference_time":
         if value is None or value == "first_readout":
             return None

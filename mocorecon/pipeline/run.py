@@ -424,6 +424,36 @@ def _volume_label(key: tuple[int, ...], keys: list[tuple[int, ...]], s: int | No
     return ", ".join(parts) or ("volume" if s is None else "slice")
 
 
+def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarray | None, log_data: Any,
+            X: np.ndarray, motion: Any, grid: tuple[int, ...], dv: tuple[float, ...], matrix: tuple[int, ...],
+            S0: Tensor, k_all: Tensor, acquired: Tensor, opt: ReconOptions,
+            progress: Callable[..., None] | None) -> tuple[np.ndarray, float, Any, dict[str, Any]]:
+    """Refine the clock offset and/or cross-calibration from the first volume (3D), then
+    recompute every readout's motion with the result (see :mod:`mocorecon.refine`)."""
+    from ..io.tracking import write_cross_calibration
+    from ..refine import refine_calibration
+
+    if not raw.is_3d:
+        raise ConfigError(f"{cfg.source}: key 'refine': calibration refinement needs a 3D volume (this is a 2D stack)")
+    counters = np.stack([raw.repetition, raw.contrast, raw.phase, raw.set], axis=1)
+    rows = np.nonzero((counters == counters[0]).all(axis=1))[0]
+    B = patient_to_logical_motion(S0, motion.patient[rows])
+    first = reconstruct_samples(torch.from_numpy(np.ascontiguousarray(kspace[rows])), k_all[rows], matrix=grid,
+                                voxel_size_mm=dv, motion=B, sample_mask=acquired[rows], whitening=whiten,
+                                recon_matrix=matrix, options=dataclasses.replace(opt, coil_mode="dominant"))
+    res = refine_calibration(kspace[rows], k_all[rows], raw.time_s[rows], log_data.times_s, log_data.poses, X,
+                             cfg.clock_offset, motion.t_ref_s, S0.numpy(), first.coil_maps[0], dv,
+                             refine=tuple(cfg.refine), sample_mask=acquired[rows], backend=opt.backend)
+    log.info("refinement %s: clock offset %.4f s, cross-calibration delta %s", "accepted" if res.accepted else
+             "rejected", res.clock_offset_s, res.delta)
+    if cfg.refined_calibration_out is not None:
+        write_cross_calibration(cfg.refined_calibration_out, res.cross_calibration)
+    new = readout_motion(raw.time_s, log_data.times_s, log_data.poses, res.cross_calibration,
+                         clock_offset_s=res.clock_offset_s, reference_time_s=motion.t_ref_s,
+                         out_of_range=cfg.out_of_range, source=str(cfg.tracking))
+    return res.cross_calibration, res.clock_offset_s, new, res.to_dict()
+
+
 def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *, write: bool = False,
                 progress: Callable[[str, int, int, float], None] | None = None) -> Reconstruction:
     """Reconstruct a dataset described by a validated config.
@@ -564,6 +594,12 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
     acquired = torch.from_numpy(np.abs(kspace).max(axis=1) > 0)
     geometry = {s: _slice_geometry(raw, None if s is None else raw.slice == s, str(cfg.kspace)) for s in slices}
     S0 = {s: slice_matrix(*geometry[s]) for s in slices}
+    refinement = None
+    clock_used = cfg.clock_offset
+    if cfg.refine and motion is not None:
+        assert log_data is not None and X is not None
+        X, clock_used, motion, refinement = _refine(cfg, raw, kspace, whiten, log_data, X, motion, grid, dv, matrix,
+                                                    S0[None], k_all, acquired, opt, progress)
     images: dict[tuple[Any, ...], Tensor] = {}
     per_recon: list[dict[str, Any]] = []
     through: dict[str, float] = {"max_through_plane_rotation_deg": 0.0, "max_through_plane_translation_mm": 0.0}
@@ -690,6 +726,9 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
             "log_format": log_data.format, "log_samples": len(log_data), "log_missing": log_data.n_missing,
             "cross_calibration": X.tolist(),
         }
+        if refinement is not None:
+            stats["refinement"] = refinement
+            stats["motion"]["clock_offset_s"] = clock_used
         if nd == 2:
             stats["motion"].update(through)
             if through["max_through_plane_translation_mm"] > 0.5 or through["max_through_plane_rotation_deg"] > 0.5:

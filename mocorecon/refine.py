@@ -1,0 +1,372 @@
+"""Refine the calibration from the data: clock offset and cross-calibration by autograd.
+
+Everything rests on the cross-calibration ``X`` (paper Eqs. 3-5) and on matching the
+tracker's clock to the readouts. Because the model is differentiable end to end (pose
+interpolation -> frame chain -> augmented k-space -> NUFFT -> residual), both can be
+estimated from the k-space itself: :func:`refine_calibration` minimises the data-consistency
+residual ``||E(theta) x - y||^2`` over the image ``x`` and
+
+    theta = (clock-offset correction dt [s], rotation vector of dX [rad], translation of dX [mm]),
+    X <- dX X,
+
+alternating CG steps on ``x`` (Toeplitz normal operator) with L-BFGS steps on ``theta``
+(gradients through the rotated trajectory and the phase; the NUFFT's derivative in its
+sample positions is :func:`mocorecon.operators.nufft.nufft_forward`).
+
+- **Coarse to fine**: a grid of twice the voxel size (the central k-space) first, then the
+  full grid. The residual is not convex in the clock offset (a move lasting 0.1 s makes
+  bumps of that width), so the clock is first scanned over its bounds in 20 ms steps on the
+  coarse grid and its three best local minima judged on the full grid; the local (L-BFGS,
+  variable projection: ``x`` re-solved at every ``theta``) refinement of all parameters
+  follows.
+- **Identifiability**: the curvature (Gauss-Newton, by central differences of the gradient)
+  is computed at the start; only its directions that the data determine to better than
+  ``identifiable_std`` (0.5 deg / 0.5 mm / 5 ms) are refined, the others stay at their start.
+  (A translation of ``X`` enters the motion only through ``(I - R) t``; without motion nothing
+  is identifiable.) The sidecar reports the directions and their uncertainty.
+- **Safeguards**: every 10th readout is held out; the refined theta is accepted only if it
+  lowers the held-out residual. Bounds: +-5 deg and +-5 mm on ``dX``, +-0.5 s on the clock.
+- **Stop**: when theta changes by less than 0.01 deg / 0.01 mm / 0.1 ms, or after
+  ``outer_iterations``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .coils.resample import upsample_centered
+from .geometry.rotations import axis_angle_to_matrix
+from .kspace.augmented import augment_kspace
+from .motion.interpolation import interpolate_poses
+from .operators.encoding import EncodingOperator
+from .operators.nufft import nufft_forward, resolve_backend
+from .solvers.cg import cg
+
+__all__ = ["RefinementResult", "refine_calibration", "REFINABLE"]
+
+#: What can be refined.
+REFINABLE = ("clock_offset", "cross_calibration")
+#: theta's scaling: one unit is 10 ms, 1 deg or 1 mm.
+_SCALE = np.array([0.01] + [math.radians(1.0)] * 3 + [1.0] * 3)
+_NAMES = ("clock_offset_s", "rotation_x_rad", "rotation_y_rad", "rotation_z_rad",
+          "translation_x_mm", "translation_y_mm", "translation_z_mm")
+
+
+@dataclass
+class RefinementResult:
+    """Outcome of :func:`refine_calibration`.
+
+    Attributes
+    ----------
+    cross_calibration : ndarray (4, 4)
+        ``X = patient_from_device`` to use (refined if accepted, else the initial one).
+    clock_offset_s : float
+        Clock offset to use, s.
+    accepted : bool
+        The refined values lowered the held-out residual.
+    initial, refined : dict
+        ``cross_calibration`` and ``clock_offset_s`` before and after.
+    delta : dict
+        The correction: ``clock_s``, ``rotation_deg`` (rotation vector of dX, patient frame),
+        ``translation_mm``.
+    identifiable : list of dict
+        Each refined direction (a unit vector over the 7 parameters, in units of 10 ms, deg,
+        mm), its curvature and its standard deviation in those units.
+    residual : dict
+        Held-out relative residual before and after; training residual history.
+    timings_s : dict
+    """
+
+    cross_calibration: np.ndarray
+    clock_offset_s: float
+    accepted: bool
+    initial: dict[str, Any]
+    refined: dict[str, Any]
+    delta: dict[str, Any]
+    identifiable: list[dict[str, Any]] = field(default_factory=list)
+    residual: dict[str, Any] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (for the sidecar)."""
+        return {"accepted": self.accepted, "initial": self.initial, "refined": self.refined, "delta": self.delta,
+                "identifiable": self.identifiable, "residual": self.residual, "timings_s": self.timings_s,
+                "cross_calibration_used": self.cross_calibration.tolist(),
+                "clock_offset_used_s": self.clock_offset_s}
+
+
+def _rigid(theta: Tensor) -> Tensor:
+    """dX (4, 4) from theta's rotation vector (rad) and translation (mm)."""
+    out = torch.eye(4, dtype=torch.float64)
+    R = axis_angle_to_matrix(theta[1:4])
+    top = torch.cat([R, theta[4:7, None]], dim=1)
+    return torch.cat([top, out[3:]], dim=0)
+
+
+class _Problem:
+    """The data-consistency residual of one volume as a function of theta and x."""
+
+    def __init__(self, y: Tensor, k_nom: Tensor, times: Tensor, log_t: Tensor, log_P: Tensor, X0: Tensor,
+                 clock0: float, t_ref: float, S0: Tensor, maps: Tensor, dv: Tensor, backend: str,
+                 dtype: torch.dtype) -> None:
+        self.y, self.k_nom, self.times = y, k_nom, times  # (C, R, S), (R, S, 3), (R,)
+        self.log_t, self.log_P, self.X0 = log_t, log_P, X0
+        self.clock0, self.t_ref = clock0, t_ref
+        self.S0, self.S0_inv = S0, torch.linalg.inv(S0)
+        self.maps, self.dv = maps, dv  # (C, *N)
+        self.backend, self.dtype = backend, dtype
+        self.im_size = tuple(maps.shape[1:])
+
+    def motion(self, theta: Tensor) -> Tensor:
+        """Logical-frame motion (R, 4, 4) of every readout for theta (scaled units)."""
+        th = theta * torch.as_tensor(_SCALE)
+        shift = self.clock0 + th[0]
+        query = torch.cat([(self.t_ref - shift).reshape(1), self.times - shift])
+        P = interpolate_poses(self.log_t, self.log_P, query, out_of_range="clamp")
+        A_dev = P[1:] @ torch.linalg.inv(P[0])[None]
+        X = _rigid(th) @ self.X0
+        A = X[None] @ A_dev @ torch.linalg.inv(X)[None]
+        return self.S0[None] @ A @ self.S0_inv[None]
+
+    def positions(self, theta: Tensor, rows: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+        """Rotated positions (3, K) rad/voxel and phases (K,) of the samples ``mask`` of ``rows``."""
+        B = self.motion(theta)[rows]
+        aug = augment_kspace(self.k_nom[rows], B)
+        om = (aug.k_rotated * self.dv)[mask].T.clamp(-math.pi, math.pi)
+        return om.contiguous(), aug.phi[mask]
+
+    def residual(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor) -> Tensor:
+        """``||E(theta) x - y||^2 / ||y||^2`` over the samples ``mask`` (r, S) of ``rows``."""
+        om, phi = self.positions(theta, rows, mask)
+        pred = nufft_forward(self.maps * x, om, backend=self.backend)
+        pred = pred * torch.polar(torch.ones_like(phi), -phi).to(pred.dtype)
+        y = self.y[:, rows][:, mask]
+        return ((pred - y).abs() ** 2).sum() / (y.abs() ** 2).sum()
+
+    def solve_x(self, theta: Tensor, rows: Tensor, mask: Tensor, x0: Tensor | None, lam_rel: float,
+                iterations: int) -> Tensor:
+        with torch.no_grad():
+            om, phi = self.positions(theta.detach(), rows, mask)
+            op = EncodingOperator(self.maps, om, phi, backend=self.backend, dtype=self.dtype)
+            rhs = op.adjoint(self.y[:, rows][:, mask])
+            lam = lam_rel * om.shape[1]
+            return cg(lambda v: op.normal(v) + lam * v, rhs, x0=x0, max_iterations=iterations,
+                      tolerance=1e-6).x
+
+
+def _curvature(prob: _Problem, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int],
+               h: float = 0.05) -> np.ndarray:
+    """Hessian of the residual in the free parameters, by central differences of the gradient."""
+    def grad(th: Tensor) -> np.ndarray:
+        th = th.clone().requires_grad_(True)
+        g, = torch.autograd.grad(prob.residual(th, x, rows, mask), th)
+        return g.detach().numpy()[free]
+
+    H = np.zeros((len(free), len(free)))
+    for j, i in enumerate(free):
+        e = torch.zeros_like(theta)
+        e[i] = h
+        H[:, j] = (grad(theta + e) - grad(theta - e)) / (2 * h)
+    return 0.5 * (H + H.T)
+
+
+def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_times_s: Any, log_poses: Any,
+                       cross_calibration: Any, clock_offset_s: float, reference_time_s: float,
+                       logical_from_patient: Any, coil_maps: Any, voxel_size_mm: Any, *,
+                       refine: tuple[str, ...] = REFINABLE, sample_mask: Any | None = None,
+                       rotation_bound_deg: float = 5.0, translation_bound_mm: float = 5.0,
+                       clock_bound_s: float = 0.5, outer_iterations: int = 8, coarse: int = 2,
+                       holdout_every: int = 10, identifiable_std: float = 0.5, lam: float = 1e-3,
+                       clock_search_step_s: float = 0.02,
+                       backend: str = "auto", progress: Any | None = None) -> RefinementResult:
+    """Refine the clock offset and/or the cross-calibration of one 3D volume from its k-space.
+
+    Parameters
+    ----------
+    kspace : (R, C, S) complex
+        Samples (whitened or not; any scale), section-3 convention.
+    k_logical : (R, S, 3)
+        Nominal positions, rad/mm, logical frame.
+    readout_times_s : (R,)
+        Scanner time of every readout, s.
+    log_times_s, log_poses : (N,), (N, 4, 4)
+        The tracking log (log clock, marker -> device).
+    cross_calibration : (4, 4)
+        Initial ``X = patient_from_device``.
+    clock_offset_s : float
+        Initial offset (log time + offset = scanner time).
+    reference_time_s : float
+        Scanner time of the reference pose.
+    logical_from_patient : (4, 4)
+        The slab's ``S0``.
+    coil_maps : (C, *N)
+        Maps in the reference frame on the solve grid ``N``.
+    voxel_size_mm : (3,)
+    refine : tuple of str
+        Any of :data:`REFINABLE`.
+
+    Returns
+    -------
+    RefinementResult
+    """
+    t0 = time.perf_counter()
+    f64 = torch.float64
+    y = torch.as_tensor(kspace).to(torch.complex64).permute(1, 0, 2)  # (C, R, S)
+    scale = float(y.abs().to(f64).pow(2).mean().sqrt())
+    y = y / max(scale, 1e-300)
+    k_nom = torch.as_tensor(k_logical, dtype=f64)
+    R, S = k_nom.shape[:2]
+    valid = torch.ones(R, S, dtype=torch.bool) if sample_mask is None else torch.as_tensor(sample_mask)
+    X0 = torch.as_tensor(np.asarray(cross_calibration, dtype=np.float64))
+    S0 = torch.as_tensor(np.asarray(logical_from_patient, dtype=np.float64))
+    maps_full = torch.as_tensor(coil_maps).to(torch.complex64)
+    dv_full = torch.as_tensor(voxel_size_mm, dtype=f64)
+    backend = resolve_backend(backend, "cpu")
+    free_all = ([0] if "clock_offset" in refine else []) + ([1, 2, 3, 4, 5, 6] if "cross_calibration" in refine else [])
+    bounds = np.array([clock_bound_s / _SCALE[0]] + [rotation_bound_deg] * 3 + [translation_bound_mm] * 3)
+    rows_all = torch.arange(R)
+    hold = rows_all[(rows_all % holdout_every) == holdout_every // 2]
+    train = rows_all[(rows_all % holdout_every) != holdout_every // 2]
+    theta0 = torch.zeros(7, dtype=f64)
+    theta = theta0.clone()
+    history: list[float] = []
+    identifiable: list[dict[str, Any]] = []
+    basis = None
+    x_tr = None
+    stages = [coarse, 1] if coarse > 1 else [1]
+    for stage, factor in enumerate(stages):
+        N = tuple(max(8, int(n) // factor) for n in maps_full.shape[1:])
+        dv = dv_full * torch.tensor([a / b for a, b in zip(maps_full.shape[1:], N)], dtype=f64)
+        maps = maps_full if factor == 1 else upsample_centered(maps_full, N)
+        prob = _Problem(y, k_nom, torch.as_tensor(readout_times_s, dtype=f64),
+                        torch.as_tensor(log_times_s, dtype=f64), torch.as_tensor(np.asarray(log_poses), dtype=f64),
+                        X0, float(clock_offset_s), float(reference_time_s), S0, maps, dv, backend,
+                        torch.complex64)
+        margin = 0.9 if factor > 1 else 1.0  # room for the rotated positions of the coarse grid
+        inside = ((k_nom * dv).abs() <= math.pi * margin).all(-1) & valid
+        m_tr, m_ho = inside[train], inside[hold]
+        x_tr = prob.solve_x(theta, train, m_tr, None if x_tr is None or factor == 1 else None, lam, 15)
+        if stage == 0:  # identifiable directions, from the curvature at the start
+            free = free_all
+            H = _curvature(prob, theta, x_tr, train, m_tr, free) if free else np.zeros((0, 0))
+            sigma2 = float(prob.residual(theta, x_tr, train, m_tr)) / max(int(m_tr.sum()) * y.shape[0], 1)
+            evals, evecs = np.linalg.eigh(H) if free else (np.zeros(0), np.zeros((0, 0)))
+            std = np.sqrt(2 * sigma2 / np.clip(evals, 1e-300, None))
+            keep = std < identifiable_std
+            basis = np.zeros((7, int(keep.sum())))
+            for j, i in enumerate(np.nonzero(keep)[0]):
+                basis[free, j] = evecs[:, i]
+                identifiable.append({"direction": dict(zip(_NAMES, np.round(basis[:, j], 4).tolist())),
+                                     "curvature": float(evals[i]), "std_units": float(std[i])})
+            if progress is not None:
+                progress(f"refine: {int(keep.sum())} of {len(free)} directions identifiable")
+        assert basis is not None
+        if basis.shape[1] == 0:
+            break
+        if stage == 0 and "clock_offset" in refine and abs(basis[0]).max() > 0.5:
+            # The residual is not convex in the clock (a move lasting 0.1 s makes bumps of that
+            # width): scan it on the coarse grid, then judge its best local minima on the full
+            # grid (the coarse grid keeps only the central k-space, where moves show less).
+            cs = np.arange(-bounds[0], bounds[0] + 1e-9, clock_search_step_s / _SCALE[0])
+            vals = []
+            for c in cs:
+                th = theta.clone()
+                th[0] = float(c)
+                x_s = prob.solve_x(th, train, m_tr, x_tr, lam, 10)  # each from the same start
+                with torch.no_grad():
+                    vals.append(float(prob.residual(th, x_s, train, m_tr)))
+            v = np.array(vals)
+            minima = [i for i in range(len(v)) if v[i] <= v[max(i - 1, 0)] and v[i] <= v[min(i + 1, len(v) - 1)]]
+            minima = sorted(minima, key=lambda i: v[i])[:3]
+            full = _Problem(y, k_nom, prob.times, prob.log_t, prob.log_P, X0, float(clock_offset_s),
+                            float(reference_time_s), S0, maps_full, dv_full, backend, torch.complex64)
+            inside_f = ((k_nom * dv_full).abs() <= math.pi).all(-1) & valid
+            best = (math.inf, 0.0)
+            for i in minima:
+                th = theta.clone()
+                th[0] = float(cs[i])
+                x_f = full.solve_x(th, train, inside_f[train], None, lam, 12)
+                with torch.no_grad():
+                    val = float(full.residual(th, x_f, train, inside_f[train]))
+                if val < best[0]:
+                    best = (val, float(cs[i]))
+            theta = theta.clone()
+            theta[0] = best[1]
+            x_tr = prob.solve_x(theta, train, m_tr, x_tr, lam, 10)
+            if progress is not None:
+                progress(f"refine: clock search: best correction {best[1] * _SCALE[0] * 1e3:+.1f} ms "
+                         f"(candidates {', '.join(f'{cs[i] * _SCALE[0] * 1e3:+.0f}' for i in minima)} ms)")
+        # Gauss-Newton in the identifiable subspace (variable projection: x re-solved at every
+        # theta; by the envelope theorem the gradient with x held there is the projected
+        # problem's), with a backtracking line search.
+        outer = outer_iterations if stage == 0 else max(2, outer_iterations // 3)
+        free_idx = [i for i in range(7) if np.abs(basis[i]).max() > 0]
+        Hs = _curvature(prob, theta, x_tr, train, m_tr, free_idx)
+        Bs = basis[free_idx]  # (f, k)
+        Hz = Bs.T @ Hs @ Bs + 1e-9 * np.eye(Bs.shape[1])
+        for it in range(outer):
+            th = theta.clone().requires_grad_(True)
+            loss = prob.residual(th, x_tr, train, m_tr)
+            g, = torch.autograd.grad(loss, th)
+            gz = basis.T @ g.detach().numpy()
+            dz = -np.linalg.solve(Hz, gz)
+            step_full = torch.as_tensor(basis @ dz)
+            f0, accepted_step = float(loss.detach()), None
+            for t in (1.0, 0.5, 0.25, 0.125):
+                cand = torch.clamp(theta + t * step_full, -torch.as_tensor(bounds), torch.as_tensor(bounds))
+                x_c = prob.solve_x(cand, train, m_tr, x_tr, lam, 8)
+                with torch.no_grad():
+                    fc = float(prob.residual(cand, x_c, train, m_tr))
+                if fc < f0:
+                    accepted_step = (cand, x_c, fc)
+                    break
+            if accepted_step is None:
+                break
+            before = theta
+            theta, x_tr, fc = accepted_step
+            history.append(fc)
+            step = (theta - before).abs().numpy()
+            if progress is not None:
+                progress(f"refine: stage {stage + 1}/{len(stages)} step {it + 1}/{outer} residual {fc:.4g}")
+            if step[0] * _SCALE[0] < 1e-4 and (step[1:4] < 0.01).all() and (step[4:] < 0.01).all():
+                break
+
+    # held-out check on the full grid: x fitted on the training readouts for each theta
+    prob_f = _Problem(y, k_nom, torch.as_tensor(readout_times_s, dtype=f64),
+                      torch.as_tensor(log_times_s, dtype=f64), torch.as_tensor(np.asarray(log_poses), dtype=f64),
+                      X0, float(clock_offset_s), float(reference_time_s), S0, maps_full, dv_full, backend,
+                      torch.complex64)
+    inside = ((k_nom * dv_full).abs() <= math.pi).all(-1) & valid
+    m_tr, m_ho = inside[train], inside[hold]
+    with torch.no_grad():
+        x0 = prob_f.solve_x(theta0, train, m_tr, None, lam, 20)
+        before = float(prob_f.residual(theta0, x0, hold, m_ho))
+        x1 = prob_f.solve_x(theta, train, m_tr, None, lam, 20)
+        after = float(prob_f.residual(theta, x1, hold, m_ho))
+    changed = bool((theta != theta0).any())
+    accepted = changed and after < before * (1 - 1e-3)
+    th = (theta * torch.as_tensor(_SCALE)).numpy()
+    X_ref = (_rigid(torch.as_tensor(th)) @ X0).numpy()
+    clock_ref = float(clock_offset_s + th[0])
+    result = RefinementResult(
+        cross_calibration=X_ref if accepted else X0.numpy(),
+        clock_offset_s=clock_ref if accepted else float(clock_offset_s),
+        accepted=accepted,
+        initial={"cross_calibration": X0.numpy().tolist(), "clock_offset_s": float(clock_offset_s)},
+        refined={"cross_calibration": X_ref.tolist(), "clock_offset_s": clock_ref},
+        delta={"clock_s": float(th[0]), "rotation_deg": np.degrees(th[1:4]).tolist(),
+               "translation_mm": th[4:].tolist()},
+        identifiable=identifiable,
+        residual={"held_out_before": before, "held_out_after": after, "training_history": history,
+                  "reason": ("accepted: lower held-out residual" if accepted else
+                             "no identifiable direction" if not changed else "rejected: held-out residual not lower")},
+        timings_s={"total_s": time.perf_counter() - t0},
+    )
+    return result
