@@ -42,6 +42,7 @@ from .coils.motion_model import COIL_MODES, reference_maps
 from .coils.resample import normalize_maps
 from .errors import ConfigError, InputError
 from .kspace.augmented import augment_kspace, grid_box_mask, to_rad_per_voxel
+from .memory import espirit_chunk_voxels
 from .operators.cartesian import CartesianSenseOp, grid_samples
 from .operators.encoding import EncodingOperator
 from .operators.nufft import resolve_backend
@@ -86,6 +87,9 @@ class ReconOptions:
         ``E^H W E x = E^H W y`` converges in a few CG iterations where the plain one needs
         hundreds (the centre of radial k-space is sampled hundreds of times more densely
         than its edge).
+    coil_chunk : int
+        Coils processed together by the NUFFTs and the Toeplitz operator (bounds memory;
+        ``max_memory`` picks it).
     device : str
         ``cpu``, ``cuda`` or ``auto``.
     dtype : torch.dtype
@@ -105,6 +109,7 @@ class ReconOptions:
     toeplitz: bool = True
     calibration_size: int = 24
     density_compensation: str = "auto"
+    coil_chunk: int = 8
     device: str = "cpu"
     dtype: torch.dtype = torch.complex64
 
@@ -338,6 +343,7 @@ def reconstruct_samples(
     normalize = True
     cal_pose = None
     W = None if whitening is None else torch.as_tensor(whitening).to(dev, opt.dtype)
+    chunk_vox = espirit_chunk_voxels(C, opt.coil_chunk)
     if coil_maps is None:
         cal = _calibration_samples(y_all, valid, omega_nominal, B, calibration, dv, scale, opt)
         keep = None
@@ -355,7 +361,7 @@ def reconstruct_samples(
             try:
                 est = estimate_coil_maps(cal.y[:, keep], cal.omega[:, keep], im_size, method="espirit",
                                          calibration_size=opt.calibration_size, lines=lines, backend=backend,
-                                         dtype=opt.dtype)
+                                         dtype=opt.dtype, max_chunk_voxels=chunk_vox)
                 est.info["calibration_readouts"] = "near the calibration pose"
             except ValueError:
                 est = None  # not fully sampled near that pose: every readout (motion-blurred)
@@ -366,7 +372,7 @@ def reconstruct_samples(
             method = "walsh" if (blurred and opt.coil_maps_method == "auto") else opt.coil_maps_method
             est = estimate_coil_maps(cal.y, cal.omega, im_size, method=method,
                                      calibration_size=opt.calibration_size, lines=lines, backend=backend,
-                                     dtype=opt.dtype, fallback=fb)
+                                     dtype=opt.dtype, fallback=fb, max_chunk_voxels=chunk_vox)
             if blurred:
                 est.info["calibration_readouts"] = "all (motion-blurred)"
         maps_scanner, support = est.maps, est.mask
@@ -427,7 +433,8 @@ def reconstruct_samples(
         backend_used = "cartesian-fft"
     else:
         op = EncodingOperator(maps, omega, phi if B is not None else None, state=state,
-                              backend=backend, toeplitz=opt.toeplitz, dtype=opt.dtype, weights=weights)
+                              backend=backend, toeplitz=opt.toeplitz, dtype=opt.dtype, weights=weights,
+                              coil_chunk=opt.coil_chunk)
         rhs = op.weighted_adjoint(y)
         if opt.toeplitz:
             op.toeplitz_normal()  # kernels now, so the timing says where time goes

@@ -70,7 +70,8 @@ def test_every_config_key_has_a_recon_flag() -> None:
               "--device": "cpu", "--backend": "finufft", "--coil-mode": "static", "--max-states": "2",
               "--coil-maps": "c.npy", "--coil-maps-frame": "reference", "--coil-maps-method": "walsh",
               "--calibration-size": "16", "--out": "o.nii", "--motion-plot": "m.png", "--image-tolerance": "0.02",
-              "--virtual-coils": "4", "--coil-compression": "0.95"}
+              "--virtual-coils": "4", "--coil-compression": "0.95", "--refine": "clock_offset",
+              "--refined-calibration-out": "x_refined.txt", "--max-memory": "8G"}
     argv = ["recon"] + [x for kv in values.items() for x in kv]
     argv += ["--no-prewhiten", "--no-motion-correction", "--complex", "--clamp"]
     args = cli._get_parser().parse_args(argv)
@@ -78,6 +79,7 @@ def test_every_config_key_has_a_recon_flag() -> None:
     assert set(ov) == set(CONFIG_KEYS), set(CONFIG_KEYS) ^ set(ov)
     assert ov["prewhiten"] is False and ov["out_of_range"] == "clamp" and ov["max_states"] == 2
     assert ov["tolerance"] == 1e-4 and ov["calibration_size"] == 16 and ov["coil_maps_method"] == "walsh"
+    assert ov["refine"] == "clock_offset" and ov["max_memory"] == "8G"
 
 
 def test_bad_coil_maps_method_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:

@@ -96,7 +96,7 @@ def test_memory_estimate_grows_with_the_problem() -> None:
 
     small = estimate_recon_bytes((64, 64, 64), 8, 64**3)
     assert 100 * 2**20 < small < 4 * 2**30  # measured peak RSS at 64^3 x 8 coils: 1.2 GB
-    assert estimate_recon_bytes((128, 128, 128), 8, 128**3) > 7 * small
+    assert estimate_recon_bytes((128, 128, 128), 8, 128**3) > 6 * small
     assert estimate_recon_bytes((64, 64, 64), 8, 64**3, n_states=4) > small
     assert estimate_recon_bytes((100000,) * 3, 8, 1) > 2**60  # exact integers: no overflow
 

@@ -165,6 +165,7 @@ _FLAG_KEYS = {
     "motion_plot": "motion_plot", "coil_maps": "coil_maps", "coil_maps_method": "coil_maps_method",
     "coil_maps_frame": "coil_maps_frame", "calibration_size": "calibration_size",
     "image_tolerance": "image_tolerance", "virtual_coils": "virtual_coils", "coil_compression": "coil_compression",
+    "refine": "refine", "refined_calibration_out": "refined_calibration_out", "max_memory": "max_memory",
 }
 #: ``recon`` switch (argparse dest) -> (config key, value it sets).
 _SWITCHES = {
@@ -233,6 +234,10 @@ def _recon_parser(sub: Any) -> argparse.ArgumentParser:
                    help=f"Tikhonov weight, relative to the diagonal of E^H E {d('lambda')}")
     g.add_argument("--device", choices=DEVICES, help=f"torch device {d('device')}")
     g.add_argument("--backend", choices=BACKENDS, help=f"NUFFT backend {d('backend')}")
+    g.add_argument("--max-memory", metavar="SIZE",
+                   help="memory the run may use, e.g. 8G or 500M: coils are processed in chunks to stay under "
+                        "it, and a run that would need more is refused before it starts (default: auto, 75%% of "
+                        "the available memory divided by $MOCORECON_JOBS)")
     g = p.add_argument_group("coil maps")
     g.add_argument("--coil-mode", choices=COIL_MODES, help=f"coil model for a moving object {d('coil_mode')}")
     g.add_argument("--max-states", type=int, metavar="N",
@@ -250,6 +255,12 @@ def _recon_parser(sub: Any) -> argparse.ArgumentParser:
     g.add_argument("--coil-compression", type=float, metavar="F",
                    help=f"SVD coil compression to the fewest virtual coils that keep this fraction of the "
                         f"energy; 0: off {d('coil_compression')}")
+    g = p.add_argument_group("experimental")
+    g.add_argument("--refine", metavar="WHAT",
+                   help="estimate from the data, comma-separated: clock_offset, cross_calibration "
+                        "(experimental; needs motion in the log)")
+    g.add_argument("--refined-calibration-out", metavar="FILE",
+                   help="write the refined cross-calibration (4x4 text) here")
     g = p.add_argument_group("outputs")
     g.add_argument("--out", metavar="FILE", help="output NIfTI, .nii or .nii.gz (default: recon.nii.gz next to "
                    "the config, or in the current folder)")
@@ -384,13 +395,14 @@ def _watch_parent(parent_pid: int) -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
-def _worker(conn: Any, parent_pid: int) -> None:
+def _worker(conn: Any, parent_pid: int, n_jobs: int = 1) -> None:
     """A batch worker process: runs the jobs its parent sends, one at a time, until ``None``.
 
     SIGINT is ignored (a terminal's Ctrl-C reaches the whole process group; the parent decides);
     SIGTERM from the parent raises :class:`Interrupted`, which removes the job's temporaries.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.environ["MOCORECON_JOBS"] = str(n_jobs)  # max_memory auto: a share of the memory per job
     warnings.showwarning = _warning_printer(Progress())
     with signals_as_exceptions():
         _watch_parent(parent_pid)
@@ -422,7 +434,7 @@ class _Pool:
 
     def _start(self) -> tuple[Any, Any]:
         parent_end, child_end = self.ctx.Pipe()
-        proc = self.ctx.Process(target=_worker, args=(child_end, os.getpid()), daemon=True,
+        proc = self.ctx.Process(target=_worker, args=(child_end, os.getpid(), self.n), daemon=True,
                                 name="mocorecon-batch-worker")
         proc.start()
         child_end.close()

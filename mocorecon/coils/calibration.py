@@ -281,7 +281,8 @@ def _energy_outside(calib: Tensor, im_size: tuple[int, ...], mask: Tensor) -> fl
 def estimate_coil_maps(y: Tensor, omega: Tensor, im_size: tuple[int, ...], *, method: str = "auto",
                        calibration_size: int = 24, lines: tuple[int, ...] | None = None, backend: str = "auto",
                        dtype: torch.dtype = torch.complex64, kernel: int = 6, threshold: float = 1e-3,
-                       crop: float = 0.8, fallback: tuple[Tensor, Tensor] | None = None) -> CoilMapEstimate:
+                       crop: float = 0.8, fallback: tuple[Tensor, Tensor] | None = None,
+                       max_chunk_voxels: int = 1 << 17) -> CoilMapEstimate:
     """Coil maps from samples, in the frame of their nominal positions.
 
     Parameters
@@ -303,6 +304,8 @@ def estimate_coil_maps(y: Tensor, omega: Tensor, im_size: tuple[int, ...], *, me
     fallback : (Tensor (C, K2), Tensor (nd, K2)), optional
         More samples (for example the other repetitions of an interleaved acquisition), used
         for ESPIRiT only when they enlarge the fully sampled box.
+    max_chunk_voxels : int
+        Voxels whose ESPIRiT matrices are held at once (bounds memory).
 
     Returns
     -------
@@ -372,7 +375,8 @@ def estimate_coil_maps(y: Tensor, omega: Tensor, im_size: tuple[int, ...], *, me
         est = _walsh(y, omega, im_size, lines, calibration_size, backend, dtype)
         est.info["note"] = f"calibration region {list(box)} too small for ESPIRiT: Walsh maps"
         return est
-    res = espirit_maps(calib, im_size, kernel=k_eff, threshold=threshold, crop=crop, dtype=dtype)
+    res = espirit_maps(calib, im_size, kernel=k_eff, threshold=threshold, crop=crop, dtype=dtype,
+                       max_chunk_voxels=max_chunk_voxels)
     mask = res.eigenvalue > crop
     missed = _energy_outside(calib, im_size, mask)
     if missed > 0.05:  # the crop cuts into the object: inconsistent calibration data

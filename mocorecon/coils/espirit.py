@@ -102,10 +102,19 @@ def signal_subspace(calib: Tensor, kernel: int, threshold: float) -> tuple[Tenso
     ks = [min(kernel, n) for n in cal]
     # The data are O(1) (divided by their peak), so the Gram matrix is safe in complex64; its
     # eigenvalues are needed to ~1e-4 of the largest (the threshold is 1e-3).
-    A = calibration_matrix(calib.to(torch.complex64), kernel)
-    gram = A.conj().T @ A  # (C k^d, C k^d) = V S^2 V^H
+    # Accumulated over slabs of windows so the calibration matrix is never held whole.
+    y = calib.to(torch.complex64)
+    n_cols = C * math.prod(ks)
+    n_win0 = cal[0] - ks[0] + 1
+    per_row = max(1, math.prod(n - k + 1 for n, k in zip(cal[1:], ks[1:])) * n_cols)
+    step = max(1, (1 << 22) // per_row)
+    gram = torch.zeros(n_cols, n_cols, dtype=torch.complex64, device=calib.device)
+    for w0 in range(0, n_win0, step):
+        w1 = min(n_win0, w0 + step)
+        A = calibration_matrix(y[:, w0 : w1 + ks[0] - 1], kernel)
+        gram += A.conj().T @ A  # (C k^d, C k^d) = V S^2 V^H
     evals, evecs = torch.linalg.eigh(gram)
-    evals, evecs = evals.to(torch.float64), evecs.to(torch.complex128)
+    evals = evals.to(torch.float64)
     evals = evals.flip(0).clamp_min(0)
     evecs = evecs.flip(1)
     top = float(evals[0]) if evals.numel() else 0.0
@@ -207,11 +216,16 @@ def espirit_maps(calib: Tensor, im_size: Sequence[int], *, kernel: int = 6, thre
 
     # H's coefficients, exactly, from its values on an L^d grid (L = 2k - 1 avoids aliasing).
     Ls = [2 * k - 1 for k in ks]
-    pad = torch.zeros(n_k, C, *Ls, dtype=torch.complex128, device=dev)
-    pad[(slice(None), slice(None), *[slice(0, k) for k in ks])] = kernels
     dims = tuple(range(2, 2 + nd))
-    F = torch.fft.ifftn(pad, dim=dims, norm="forward")  # F_nc[j] = sum_p VH[n,c,p] e^{+i 2 pi p j / L}
-    Hs = torch.einsum("nc...,nd...->...cd", F, F.conj()) / math.prod(ks)  # (*L, C, C)
+    Hs = torch.zeros(*Ls, C, C, dtype=torch.complex64, device=dev)
+    k_step = max(1, (1 << 22) // (C * math.prod(Ls)))  # kernels per slab (~32 MB of pad)
+    for n0 in range(0, n_k, k_step):
+        part = kernels[n0 : n0 + k_step]
+        pad = torch.zeros(part.shape[0], C, *Ls, dtype=torch.complex64, device=dev)
+        pad[(slice(None), slice(None), *[slice(0, k) for k in ks])] = part.to(torch.complex64)
+        F = torch.fft.ifftn(pad, dim=dims, norm="forward")  # F_nc[j] = sum_p VH[n,c,p] e^{+i 2 pi p j / L}
+        Hs += torch.einsum("nc...,nd...->...cd", F, F.conj())
+    Hs /= math.prod(ks)  # (*L, C, C)
     h = torch.fft.fftn(Hs, dim=tuple(range(nd)), norm="forward")  # h[D] at fftfreq index D
     h = h.to(torch.complex64 if dtype == torch.complex64 else torch.complex128)
 

@@ -186,7 +186,7 @@ def reference_direction(maps: Tensor) -> Tensor:
     return U[:, -1].to(maps.dtype)
 
 
-def resample_unit_maps(maps: Tensor, motion: Tensor, voxel_size_mm: Any, *, chunk: int = 1 << 18) -> Tensor:
+def resample_unit_maps(maps: Tensor, motion: Tensor, voxel_size_mm: Any, *, chunk: int | None = None) -> Tensor:
     """Resample unit-norm maps (C, *N) with ``C(B u0)``, interpolating phase-aligned.
 
     Normalised maps carry a per-voxel common phase (relative to a virtual body coil) that
@@ -214,6 +214,8 @@ def resample_unit_maps(maps: Tensor, motion: Tensor, voxel_size_mm: Any, *, chun
     flat = maps.reshape(C, -1)
     strides = torch.tensor([math.prod(N[d + 1:]) for d in range(nd)], device=dev)
     out = torch.zeros(motion.shape[0], C, math.prod(N), dtype=maps.dtype, device=dev)
+    if chunk is None:  # voxels per step: the corner vectors (2^nd, C, V) and their products ~8 MB each
+        chunk = max(2048, (1 << 20) // (C << nd))
     coords = _voxel_coordinates(motion, tuple(N), voxel_size_mm, dev).reshape(motion.shape[0], -1, nd)
     for s in range(motion.shape[0]):
         for v0 in range(0, coords.shape[1], chunk):

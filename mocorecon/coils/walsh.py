@@ -56,23 +56,34 @@ def walsh_maps(coil_images: Tensor, *, kernel_size: int | None = None, stride: i
     cdtype = coil_images.dtype
     peak = coil_images.abs().max()
     imgs = coil_images / torch.where(peak > 0, peak, torch.ones_like(peak))
-    # Local covariance R_ij = <I_i conj(I_j)>, averaged by a box and subsampled.
-    prod = imgs[:, None] * imgs[None].conj()  # (C, C, *N)
-    flat = torch.view_as_real(prod.reshape(C * C, *N)).movedim(-1, 1).reshape(C * C * 2, *N)
+    # Local covariance R_ij = <I_i conj(I_j)>, averaged by a box and subsampled; one row i
+    # at a time, so the full-resolution products (C, *N) are never held for all C^2 pairs.
     if kernel_size is None:
         kernel_size = max(3, int(round(max(N) / 10)) // 2 * 2 + 1)
     if stride is None:
         stride = max(1, max(N) // 32) if max(N) >= 48 else 1
-    pooled = box_average(flat.float(), kernel_size | 1, stride)
-    Nc = pooled.shape[1:]
+    rows = []
+    for i in range(C):
+        prod = imgs[i : i + 1] * imgs.conj()  # (C, *N)
+        flat = torch.view_as_real(prod).movedim(-1, 1).reshape(C * 2, *N)
+        rows.append(box_average(flat.float(), kernel_size | 1, stride))  # (2C, *Nc)
+        del prod, flat
+    pooled = torch.stack(rows)  # (C, 2C, *Nc)
+    del rows
+    Nc = pooled.shape[2:]
     pooled = pooled.reshape(C * C, 2, *Nc).movedim(1, -1).contiguous()
     Rc = torch.view_as_complex(pooled).reshape(C, C, -1).permute(2, 0, 1).contiguous()  # (V, C, C)
+    del pooled
     scale = torch.diagonal(Rc, dim1=-2, dim2=-1).real.sum(-1, keepdim=True).clamp_min(1e-30)
     Rc = Rc / scale[..., None]  # trace 1 per voxel: the power iteration cannot overflow
     v = torch.full((Rc.shape[0], C), C**-0.5, dtype=Rc.dtype, device=Rc.device)
-    for _ in range(power_iterations):
-        v = (Rc * v[:, None, :]).sum(-1)  # batched 'vij,vj->vi' without tiny-matrix bmm
-        v = v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(1e-30)
+    step = max(1024, (1 << 22) // (C * C))  # voxels per chunk: temporaries of ~32 MB
+    for v0 in range(0, Rc.shape[0], step):
+        R, u = Rc[v0 : v0 + step], v[v0 : v0 + step]
+        for _ in range(power_iterations):
+            u = (R * u[:, None, :]).sum(-1)  # batched 'vij,vj->vi' without tiny-matrix bmm
+            u = u / torch.linalg.vector_norm(u, dim=-1, keepdim=True).clamp_min(1e-30)
+        v[v0 : v0 + step] = u
     # Phase relative to a virtual body coil (the first principal component of the images):
     # smooth everywhere, unlike one physical coil's phase, which is singular where that coil
     # sees nothing (and then breaks interpolation and resampling of the maps).

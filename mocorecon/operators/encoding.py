@@ -38,6 +38,8 @@ class EncodingOperator(LinearOperator):
         NUFFT backend (see :mod:`mocorecon.operators.nufft`).
     toeplitz : bool
         Apply ``normal`` with the Toeplitz operator (default) instead of a NUFFT pair.
+    coil_chunk : int
+        Coils transformed together (bounds the NUFFT and FFT workspaces).
     weights : Tensor, shape (K,), optional
         Real sample weights ``W`` (density compensation). ``normal`` is then
         ``E^H W E`` and :meth:`weighted_adjoint` gives ``E^H W y``: the weighted least-squares
@@ -47,7 +49,7 @@ class EncodingOperator(LinearOperator):
 
     def __init__(self, maps: Tensor, omega: Tensor, phi: Tensor | None = None, *,
                  state: Tensor | None = None, backend: str = "auto", toeplitz: bool = True,
-                 dtype: torch.dtype = torch.complex64, weights: Tensor | None = None) -> None:
+                 dtype: torch.dtype = torch.complex64, weights: Tensor | None = None, coil_chunk: int = 8) -> None:
         if maps.ndim == omega.shape[0] + 1:
             maps = maps[None]
         n_states, n_coils = maps.shape[:2]
@@ -76,6 +78,7 @@ class EncodingOperator(LinearOperator):
         self.backend = self.nuffts[0].backend if len(self.nuffts) else backend
         self.phase = PhaseOp(phi) if phi is not None else None
         self.use_toeplitz = toeplitz
+        self.coil_chunk = max(1, int(coil_chunk))
         self._omega_sorted = omega_sorted
         self.weights = None if weights is None else weights.to(self.maps.real.dtype)
         self._weights_sorted = None if weights is None else self.weights[order]
@@ -94,13 +97,15 @@ class EncodingOperator(LinearOperator):
                 kernels.append(toeplitz_kernel(self._omega_sorted[:, start : start + c], self.im_size, w,
                                                backend=self.backend, dtype=self.dtype))
                 start += c
-            self._toeplitz = ToeplitzNormal(torch.stack(kernels), self.maps)
+            self._toeplitz = ToeplitzNormal(torch.stack(kernels), self.maps, coil_chunk=self.coil_chunk)
         return self._toeplitz
 
     def forward(self, x: Tensor) -> Tensor:
         nd = len(self.im_size)
         x = x.to(self.dtype).unsqueeze(-nd - 1)  # (..., 1, *N)
-        parts = [nufft(x * self.maps[s]) for s, nufft in enumerate(self.nuffts)]
+        k = self.coil_chunk
+        parts = [torch.cat([nufft(x * self.maps[s, c0:c0 + k]) for c0 in range(0, self.n_coils, k)], dim=-2)
+                 for s, nufft in enumerate(self.nuffts)]
         y = torch.cat(parts, dim=-1)[..., self.inverse_order]
         return self.phase(y) if self.phase is not None else y
 
@@ -110,10 +115,12 @@ class EncodingOperator(LinearOperator):
         if self.phase is not None:
             y = self.phase.adjoint(y)
         y = y[..., self.order]
-        out, start = None, 0
+        out, start, k = None, 0, self.coil_chunk
         for s, (nufft, c) in enumerate(zip(self.nuffts, self.counts)):
-            xs = (nufft.adjoint(y[..., start : start + c]) * self.maps[s].conj()).sum(-nd - 1)
-            out = xs if out is None else out + xs
+            for c0 in range(0, self.n_coils, k):
+                ys = y[..., c0:c0 + k, start : start + c]
+                xs = (nufft.adjoint(ys) * self.maps[s, c0:c0 + k].conj()).sum(-nd - 1)
+                out = xs if out is None else out + xs
             start += c
         return out
 

@@ -115,6 +115,7 @@ class ReconConfig:
     virtual_coils: int = 0
     coil_compression: float = 0.0
     refine: list[str] = field(default_factory=list)
+    max_memory: str = "auto"
     refined_calibration_out: Path | None = None
     prewhiten: bool = True
     complex: bool = False
@@ -244,6 +245,16 @@ def _check(key: str, value: Any, where: str, base: Path | None) -> Any:
         if key == "coil_compression" and not 0 <= value <= 1:
             raise bad("a fraction of the energy in [0, 1] (0: off)")
         return float(value)
+    if key == "max_memory":
+        from ..memory import parse_size
+
+        if value in (None, "auto"):
+            return "auto"
+        try:
+            parse_size(value)
+        except ValueError as exc:
+            raise bad(str(exc)) from None
+        return str(value)
     if key == "refine":
         items = value.split(",") if isinstance(value, str) else value
         if not isinstance(items, list) or not all(isinstance(v, str) for v in items):

@@ -195,25 +195,38 @@ def _read_log(cfg: ReconConfig) -> Any:
     return log_data
 
 
-def _check_raw(cfg: ReconConfig, raw: RawData, nd: int, grid: tuple[int, ...], use_motion: bool) -> None:
-    """Data checks before the solve: some signal, and a problem that fits in memory."""
-    from ..memory import available_memory_bytes, estimate_recon_bytes, format_bytes
+def _check_raw(cfg: ReconConfig, raw: RawData, nd: int, grid: tuple[int, ...], use_motion: bool) -> int:
+    """Data checks before the solve: some signal, and a problem that fits in memory.
+
+    The memory bound is ``max_memory`` (default: 75% of the memory available, divided by the
+    parallel jobs of a batch). Returns the coil chunk that keeps the estimate under it (the
+    Toeplitz operator and the NUFFTs process that many coils at a time); a problem that does
+    not fit even one coil at a time is refused here, before the solve, naming the minimum."""
+    from ..memory import format_bytes, memory_bound, plan_coil_chunk, process_rss_bytes
 
     if not np.any(raw.kspace):
         raise InputError(f"{cfg.kspace}: every imaging k-space sample is zero ({raw.n_readouts} readouts of "
                          f"{raw.n_coils} coils): there is no signal to reconstruct")
     n_solves = len(set(raw.slice.tolist())) if nd == 2 else 1
     n_states = cfg.max_states if use_motion and cfg.coil_mode in ("auto", "states") else 1
-    need = estimate_recon_bytes(grid, raw.n_coils, raw.n_readouts * raw.n_samples // n_solves, n_states)
-    have = available_memory_bytes()
-    if have is not None and need > have:
+    try:
+        bound = memory_bound(cfg.max_memory)
+    except ValueError as exc:
+        raise ConfigError(f"{cfg.source}: key 'max_memory': {exc}") from None
+    raw_bytes = 2 * int(raw.kspace.nbytes)  # as read, and whitened
+    coils = int(cfg.virtual_coils) if cfg.virtual_coils else raw.n_coils
+    chunk, need = plan_coil_chunk(bound, grid, coils, raw.n_readouts * raw.n_samples // n_solves, n_states,
+                                  raw_bytes, process_rss_bytes())
+    if chunk == 0:
         em = "x".join(str(int(v)) for v in raw.encoded_matrix)
         rm = "x".join(str(int(v)) for v in raw.recon_matrix)
         field = ("reconSpace.matrixSize " + rm) if np.prod(raw.recon_matrix.astype(float)) >= np.prod(
             raw.encoded_matrix.astype(float)) else ("encodedSpace.matrixSize " + em)
-        raise InputError(f"{cfg.kspace}: header: encoding[0].{field}: the reconstruction needs about "
-                         f"{format_bytes(need)} of memory (solve grid {'x'.join(map(str, grid))}, {raw.n_coils} "
-                         f"coils), more than the {format_bytes(have)} available")
+        raise InputError(f"{cfg.kspace}: header: encoding[0].{field}: the reconstruction needs at least "
+                         f"{format_bytes(need)} of memory (solve grid {'x'.join(map(str, grid))}, {coils} "
+                         f"coils, one coil at a time), more than the {format_bytes(bound or 0)} allowed "
+                         "(max_memory, default 75% of the available memory)")
+    return chunk
 
 
 def _check_inputs(cfg: ReconConfig, write: bool) -> OutputPlan | None:
@@ -543,7 +556,7 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
                          "(non-Cartesian data need their per-sample trajectory)")
     nd = 3 if raw.is_3d else 2
     grid, dv, matrix = _grid(raw, nd)
-    _check_raw(cfg, raw, nd, grid, use_motion)
+    coil_chunk = _check_raw(cfg, raw, nd, grid, use_motion)
     motion = None
     if use_motion:
         assert log_data is not None
@@ -570,7 +583,7 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
     maps_user = _load_maps(cfg, raw, nd, matrix, whiten)
 
     opt = ReconOptions(lam=cfg.lambda_, max_iterations=cfg.iterations, tolerance=cfg.tolerance,
-                       image_tolerance=cfg.image_tolerance or None,
+                       image_tolerance=cfg.image_tolerance or None, coil_chunk=coil_chunk,
                        backend=cfg.backend, coil_mode=cfg.coil_mode, max_states=cfg.max_states,
                        calibration_size=cfg.calibration_size, device=cfg.device,
                        coil_maps_method=cfg.coil_maps_method)
