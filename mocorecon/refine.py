@@ -25,7 +25,9 @@ sample positions is :func:`mocorecon.operators.nufft.nufft_forward`).
   (A translation of ``X`` enters the motion only through ``(I - R) t``; without motion nothing
   is identifiable.) The sidecar reports the directions and their uncertainty.
 - **Safeguards**: every 10th readout is held out; the refined theta is accepted only if it
-  lowers the held-out residual. Bounds: +-5 deg and +-5 mm on ``dX``, +-0.5 s on the clock.
+  lowers the held-out residual significantly: a paired test over the held-out readouts
+  (mean decrease over its standard error, ``z > held_out_z = 3``). Bounds: +-5 deg and
+  +-5 mm on ``dX``, +-0.5 s on the clock.
 - **Stop**: when theta changes by less than 0.01 deg / 0.01 mm / 0.1 ms, or after
   ``outer_iterations``.
 """
@@ -150,6 +152,16 @@ class _Problem:
         y = self.y[:, rows][:, mask]
         return ((pred - y).abs() ** 2).sum() / (y.abs() ** 2).sum()
 
+    def residual_per_readout(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor) -> Tensor:
+        """``sum |E(theta) x - y|^2`` of each readout of ``rows`` (r,), over its samples ``mask``,
+        in the units of ``y``."""
+        om, phi = self.positions(theta, rows, mask)
+        pred = nufft_forward(self.maps * x, om, backend=self.backend)
+        pred = pred * torch.polar(torch.ones_like(phi), -phi).to(pred.dtype)
+        err = ((pred - self.y[:, rows][:, mask]).abs() ** 2).sum(0).to(torch.float64)  # (K,)
+        row = torch.arange(len(rows))[:, None].expand(-1, mask.shape[1])[mask]
+        return torch.zeros(len(rows), dtype=torch.float64).index_add_(0, row, err)
+
     def solve_x(self, theta: Tensor, rows: Tensor, mask: Tensor, x0: Tensor | None, lam_rel: float,
                 iterations: int) -> Tensor:
         with torch.no_grad():
@@ -184,7 +196,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                        rotation_bound_deg: float = 5.0, translation_bound_mm: float = 5.0,
                        clock_bound_s: float = 0.5, outer_iterations: int = 8, coarse: int = 2,
                        holdout_every: int = 10, identifiable_std: float = 0.5, lam: float = 1e-3,
-                       clock_search_step_s: float = 0.02,
+                       clock_search_step_s: float = 0.02, held_out_z: float = 3.0,
                        backend: str = "auto", progress: Any | None = None) -> RefinementResult:
     """Refine the clock offset and/or the cross-calibration of one 3D volume from its k-space.
 
@@ -347,11 +359,19 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     m_tr, m_ho = inside[train], inside[hold]
     with torch.no_grad():
         x0 = prob_f.solve_x(theta0, train, m_tr, None, lam, 20)
-        before = float(prob_f.residual(theta0, x0, hold, m_ho))
+        r0 = prob_f.residual_per_readout(theta0, x0, hold, m_ho)
         x1 = prob_f.solve_x(theta, train, m_tr, None, lam, 20)
-        after = float(prob_f.residual(theta, x1, hold, m_ho))
+        r1 = prob_f.residual_per_readout(theta, x1, hold, m_ho)
+    norm = float((prob_f.y[:, hold][:, m_ho].abs().to(f64) ** 2).sum())
+    before, after = float(r0.sum()) / norm, float(r1.sum()) / norm
+    # Paired test over the held-out readouts: the decrease must stand out of the readout-to-
+    # readout scatter of the differences (z > held_out_z), not only be positive; noise fitted on
+    # the training readouts lowers the held-out residual by chance about as often as it raises it.
+    d = (r0 - r1).numpy()
+    n_ho = max(len(d), 1)
+    z = float(d.mean() / max(d.std(ddof=1) / math.sqrt(n_ho), 1e-300)) if len(d) > 1 else 0.0
     changed = bool((theta != theta0).any())
-    accepted = changed and after < before * (1 - 1e-3)
+    accepted = changed and after < before * (1 - 1e-3) and z > held_out_z
     th = (theta * torch.as_tensor(_SCALE)).numpy()
     X_ref = (_rigid(torch.as_tensor(th)) @ X0).numpy()
     clock_ref = float(clock_offset_s + th[0])
@@ -364,9 +384,11 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         delta={"clock_s": float(th[0]), "rotation_deg": np.degrees(th[1:4]).tolist(),
                "translation_mm": th[4:].tolist()},
         identifiable=identifiable,
-        residual={"held_out_before": before, "held_out_after": after, "training_history": history,
-                  "reason": ("accepted: lower held-out residual" if accepted else
-                             "no identifiable direction" if not changed else "rejected: held-out residual not lower")},
+        residual={"held_out_before": before, "held_out_after": after, "held_out_z": z,
+                  "held_out_readouts": int(len(d)), "training_history": history,
+                  "reason": (f"accepted: lower held-out residual (z = {z:.1f})" if accepted else
+                             "no identifiable direction" if not changed else
+                             f"rejected: held-out residual not significantly lower (z = {z:.1f} <= {held_out_z:g})")},
         timings_s={"total_s": time.perf_counter() - t0},
     )
     return result

@@ -164,6 +164,8 @@ class OutputPlan:
         The motion plot PNG, if configured.
     inputs : dict of str to Path
         The run's input files, by config key (``config`` for the config file).
+    refined_calibration : Path or None
+        Where the refined cross-calibration goes (``refined_calibration_out``), if configured.
     fingerprint : dict or None
         :func:`fingerprint` of the config, stored in the sidecars as ``provenance``.
     """
@@ -172,6 +174,7 @@ class OutputPlan:
     motion_plot: Path | None
     inputs: dict[str, Path] = field(default_factory=dict)
     fingerprint: dict[str, Any] | None = None
+    refined_calibration: Path | None = None
 
     def image_path(self, gi: int) -> Path:
         """NIfTI of slice group ``gi`` (0: :attr:`image`)."""
@@ -186,6 +189,8 @@ class OutputPlan:
                     ("sidecar" if gi == 0 else "slice-group sidecar", sidecar_path(img))]
         if self.motion_plot is not None:
             out.append(("motion plot", self.motion_plot))
+        if self.refined_calibration is not None:
+            out.append(("refined cross-calibration", self.refined_calibration))
         return out
 
     def check(self, n_groups: int = 1) -> None:
@@ -219,7 +224,10 @@ def plan_outputs(cfg: Any, *, with_fingerprint: bool = True) -> OutputPlan:
     plot = Path(cfg.motion_plot) if getattr(cfg, "motion_plot", None) is not None else None
     if plot is not None and (not plot.name.lower().endswith(".png") or plot.name.lower() == ".png"):
         raise ConfigError(f"{cfg.source}: key 'motion_plot': must be a file name ending in .png, got {str(plot)!r}")
-    plan = OutputPlan(image=image, motion_plot=plot, inputs=input_files(cfg))
+    if getattr(cfg, "refined_calibration_out", None) is not None and not getattr(cfg, "refine", None):
+        raise ConfigError(f"{cfg.source}: key 'refined_calibration_out': needs 'refine' (clock_offset and/or "
+                          "cross_calibration); without it there is nothing refined to write")
+    plan = _plan_of(cfg)
     plan.check(1)
     _check_group_names(image, plan.inputs)
     if with_fingerprint:
@@ -229,7 +237,9 @@ def plan_outputs(cfg: Any, *, with_fingerprint: bool = True) -> OutputPlan:
 
 def _plan_of(cfg: Any) -> OutputPlan:
     plot = Path(cfg.motion_plot) if getattr(cfg, "motion_plot", None) is not None else None
-    return OutputPlan(image=Path(cfg.output), motion_plot=plot, inputs=input_files(cfg))
+    xref = getattr(cfg, "refined_calibration_out", None)
+    return OutputPlan(image=Path(cfg.output), motion_plot=plot, inputs=input_files(cfg),
+                      refined_calibration=Path(xref) if xref is not None else None)
 
 
 def _group_pattern(image: Path) -> re.Pattern[str]:
@@ -400,7 +410,8 @@ def _write_error(exc: OSError, path: Path) -> InputError:
 
 
 def write_outputs(plan: OutputPlan, groups: Sequence[tuple[Any, Any]], stats: dict[str, Any], *,
-                  complex_output: bool = False, motion_plot: Any = None) -> list[Path]:
+                  complex_output: bool = False, motion_plot: Any = None,
+                  refined_calibration: Any = None) -> list[Path]:
     """Write a run's outputs together: all replaced, or none (see the module notes).
 
     Parameters
@@ -415,6 +426,8 @@ def write_outputs(plan: OutputPlan, groups: Sequence[tuple[Any, Any]], stats: di
         complex64 instead of magnitude float32.
     motion_plot : matplotlib.figure.Figure, optional
         Written to ``plan.motion_plot`` when both are given.
+    refined_calibration : array_like (4, 4), optional
+        Written to ``plan.refined_calibration`` (4x4 text) when both are given.
 
     Returns
     -------
@@ -443,6 +456,13 @@ def write_outputs(plan: OutputPlan, groups: Sequence[tuple[Any, Any]], stats: di
                 current = plan.motion_plot
                 save_png(motion_plot, group.stage(plan.motion_plot), atomic=False)
                 written.append(plan.motion_plot)
+            if refined_calibration is not None and plan.refined_calibration is not None:
+                from .tracking import cross_calibration_text
+
+                current = plan.refined_calibration
+                with open(group.stage(plan.refined_calibration), "w", encoding="utf-8") as fh:
+                    fh.write(cross_calibration_text(refined_calibration, plan.refined_calibration))
+                written.append(plan.refined_calibration)
             for gi, path in enumerate(paths):  # sidecars last: a new sidecar implies a new image
                 current = sidecar_path(path)
                 text = json_dumps({**stats, "output": str(path), "slice_group": gi, "output_sha256": digests[gi],

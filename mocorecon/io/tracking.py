@@ -889,6 +889,23 @@ def write_tracking_xpace(
     write_text_atomic(path, "\n".join(out) + "\n")
 
 
+def cross_calibration_text(matrix: Any, path: PathLike | None = None) -> str:
+    """The text of a cross-calibration file (see :func:`write_cross_calibration`); ``path``
+    names the file in the error for a matrix that is not rigid."""
+    m = _validate_rigid(np.asarray(matrix, dtype=np.float64), _name(path) if path is not None else "matrix")
+    import io
+
+    buf = io.StringIO()
+    np.savetxt(
+        buf,
+        m,
+        fmt="%.17g",
+        header="mocorecon cross-calibration X = patient_from_device (4x4, rigid, mm; "
+        "device coordinates -> patient LPS coordinates)",
+    )
+    return buf.getvalue()
+
+
 def write_cross_calibration(path: PathLike, matrix: Any) -> None:
     """Write the cross-calibration ``X = patient_from_device`` as a 4x4 text matrix.
 
@@ -900,15 +917,4 @@ def write_cross_calibration(path: PathLike, matrix: Any) -> None:
         Rigid transform, device -> patient (LPS) coordinates, mm. Validated like
         :func:`read_cross_calibration`.
     """
-    m = _validate_rigid(np.asarray(matrix, dtype=np.float64), _name(path))
-    import io
-
-    buf = io.StringIO()
-    np.savetxt(
-        buf,
-        m,
-        fmt="%.17g",
-        header="mocorecon cross-calibration X = patient_from_device (4x4, rigid, mm; "
-        "device coordinates -> patient LPS coordinates)",
-    )
-    write_text_atomic(path, buf.getvalue())
+    write_text_atomic(path, cross_calibration_text(matrix, path))

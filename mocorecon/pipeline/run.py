@@ -96,6 +96,7 @@ class Reconstruction:
     _groups: list[tuple[Tensor, np.ndarray]] = field(default_factory=list)
     #: the motion plot's data (times, rotations, translations, reference time, title), if one is configured
     _plot: dict[str, Any] | None = None
+    _refined_x: Any = field(default=None, repr=False)
 
     def __repr__(self) -> str:
         shape = "x".join(str(n) for n in self.image.shape)
@@ -150,7 +151,7 @@ class Reconstruction:
             figure = motion_plot_figure(**self._plot)
         stats["warnings"] = list(dict.fromkeys(stats.get("warnings", [])))
         return write_outputs(plan, [(img.numpy(), aff) for img, aff in self._groups], stats,
-                             complex_output=cfg.complex, motion_plot=figure)
+                             complex_output=cfg.complex, motion_plot=figure, refined_calibration=self._refined_x)
 
 
 def cross_calibration_for(cfg: ReconConfig, raw: RawData | None, fmt: str,
@@ -443,7 +444,6 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
             progress: Callable[..., None] | None) -> tuple[np.ndarray, float, Any, dict[str, Any]]:
     """Refine the clock offset and/or cross-calibration from the first volume (3D), then
     recompute every readout's motion with the result (see :mod:`mocorecon.refine`)."""
-    from ..io.tracking import write_cross_calibration
     from ..refine import refine_calibration
 
     if not raw.is_3d:
@@ -459,8 +459,6 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
                              refine=tuple(cfg.refine), sample_mask=acquired[rows], backend=opt.backend)
     log.info("refinement %s: clock offset %.4f s, cross-calibration delta %s", "accepted" if res.accepted else
              "rejected", res.clock_offset_s, res.delta)
-    if cfg.refined_calibration_out is not None:
-        write_cross_calibration(cfg.refined_calibration_out, res.cross_calibration)
     new = readout_motion(raw.time_s, log_data.times_s, log_data.poses, res.cross_calibration,
                          clock_offset_s=res.clock_offset_s, reference_time_s=motion.t_ref_s,
                          out_of_range=cfg.out_of_range, source=str(cfg.tracking))
@@ -760,8 +758,17 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
         msg = _no_plot_message(cfg)
         notes.append(msg)
         warnings.warn(msg, UserWarning, stacklevel=2)
+    refined_x = None
+    if cfg.refined_calibration_out is not None:
+        if refinement is not None:
+            refined_x = X  # the refined X if accepted, else the initial one (the sidecar says which)
+        elif write:
+            msg = (f"{cfg.refined_calibration_out}: refined cross-calibration not written: there was no motion "
+                   "correction to refine")
+            notes.append(msg)
+            warnings.warn(msg, UserWarning, stacklevel=2)
     result = Reconstruction(image=image, affine=affine_ras(aff_lps), affine_lps=aff_lps, stats=stats, config=cfg,
-                            _groups=groups_out, _plot=plot)
+                            _groups=groups_out, _plot=plot, _refined_x=refined_x)
     if write:  # every output staged, then all renamed (sidecars last), or none: io/outputs.py
         assert plan is not None
         stats["wall_time_s"] = time.perf_counter() - t_start

@@ -1,0 +1,191 @@
+"""Calibration refinement (experimental, ``refine``): the NUFFT's derivative in its sample
+positions against an explicit DFT, the refinement problem's gradient against finite
+differences, the no-motion refusal, and the outputs of ``recon --refine`` end to end."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safety_helpers import one_line_error
+
+from mocorecon.cli.main import main
+from mocorecon.operators.nufft import nufft_forward
+from mocorecon.sim.simulate import simulate
+
+
+def _dft(x: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
+    """Explicit type-2 DFT ``y_j = sum_n x[n] exp(-i omega_j . (n - N//2))`` (autograd-able)."""
+    grids = torch.meshgrid(*[torch.arange(n, dtype=torch.float64) - n // 2 for n in x.shape], indexing="ij")
+    u = torch.stack([g.reshape(-1) for g in grids])  # (nd, V)
+    phase = omega.T @ u  # (K, V)
+    return torch.exp(-1j * phase) @ x.reshape(-1).to(torch.complex128)
+
+
+@pytest.mark.parametrize("backend", ["finufft", "torchkbnufft"])
+@pytest.mark.parametrize("shape", [(6, 5), (5, 6, 4)])
+def test_position_gradient_matches_an_explicit_dft(backend: str, shape: tuple[int, ...]) -> None:
+    gen = torch.Generator().manual_seed(1)
+    x = torch.randn(*shape, dtype=torch.complex128, generator=gen).to(torch.complex64)
+    omega = (torch.rand(len(shape), 17, dtype=torch.float64, generator=gen) * 2 - 1) * 3.0
+    target = torch.randn(17, dtype=torch.complex128, generator=gen)
+
+    om_a = omega.clone().requires_grad_(True)
+    x_a = x.clone().requires_grad_(True)
+    loss = (nufft_forward(x_a, om_a, backend=backend).to(torch.complex128) - target).abs().pow(2).sum()
+    g_om, g_x = torch.autograd.grad(loss, (om_a, x_a))
+
+    om_b = omega.clone().requires_grad_(True)
+    x_b = x.to(torch.complex128).clone().requires_grad_(True)
+    ref = (_dft(x_b, om_b) - target).abs().pow(2).sum()
+    r_om, r_x = torch.autograd.grad(ref, (om_b, x_b))
+
+    tol = 1e-4 if backend == "finufft" else 3e-3  # torchkbnufft's default Kaiser-Bessel table: ~1e-3
+    assert float(loss.detach()) == pytest.approx(float(ref.detach()), rel=tol)
+    assert torch.allclose(g_om.to(torch.float64), r_om, rtol=10 * tol, atol=10 * tol * float(r_om.abs().max()))
+    assert torch.allclose(g_x.to(torch.complex128), r_x, rtol=10 * tol, atol=10 * tol * float(r_x.abs().max()))
+
+
+def test_position_gradient_matches_finite_differences() -> None:
+    gen = torch.Generator().manual_seed(2)
+    x = torch.randn(8, 7, 6, dtype=torch.complex64, generator=gen)
+    omega = (torch.rand(3, 30, dtype=torch.float64, generator=gen) * 2 - 1) * 2.5
+    w = torch.randn(30, dtype=torch.complex64, generator=gen)
+
+    def f(om: torch.Tensor) -> torch.Tensor:
+        return (nufft_forward(x, om, backend="finufft") * w.conj()).real.sum().to(torch.float64)
+
+    om = omega.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(f(om), om)
+    g = g.detach()
+    h = 1e-3
+    for d, j in [(0, 3), (1, 11), (2, 29)]:
+        e = torch.zeros_like(omega)
+        e[d, j] = h
+        fd = (f(omega + e) - f(omega - e)) / (2 * h)
+        assert float(g[d, j]) == pytest.approx(float(fd), rel=2e-3, abs=2e-3 * float(g.abs().max()))
+
+
+def test_refinement_residual_gradient_matches_finite_differences() -> None:
+    """d residual / d theta (clock, rotation, translation of X) by autograd through the pose
+    interpolation, the frame chain, the augmented k-space and the NUFFT, against central
+    differences of the same residual."""
+    from mocorecon.refine import _Problem
+
+    gen = torch.Generator().manual_seed(3)
+    N, C, R, S = (8, 8, 6), 2, 12, 8
+    maps = torch.randn(C, *N, dtype=torch.complex64, generator=gen)
+    x = torch.randn(*N, dtype=torch.complex64, generator=gen)
+    dv = torch.tensor([2.0, 2.0, 3.0], dtype=torch.float64)
+    ky, kz = torch.meshgrid(torch.arange(4) - 2, torch.arange(3) - 1, indexing="ij")
+    kx = torch.arange(S) - S // 2
+    k = torch.zeros(R, S, 3, dtype=torch.float64)
+    k[..., 0] = kx[None] * 2 * math.pi / (N[0] * dv[0])
+    k[..., 1] = (ky.reshape(-1, 1) * 2 * math.pi / (N[1] * dv[1])).expand(R, S)
+    k[..., 2] = (kz.reshape(-1, 1) * 2 * math.pi / (N[2] * dv[2])).expand(R, S)
+    times = torch.linspace(0.0, 1.1, R, dtype=torch.float64) + 100.0
+    log_t = torch.linspace(-1.0, 3.0, 41, dtype=torch.float64) + 87.5
+    from scipy.spatial.transform import Rotation
+
+    poses = np.tile(np.eye(4), (41, 1, 1))
+    ang = np.linspace(0, 6, 41)
+    poses[:, :3, :3] = Rotation.from_rotvec(np.radians(ang)[:, None] * np.array([0.3, 0.8, 0.5])).as_matrix()
+    poses[:, :3, 3] = np.linspace(0, 1, 41)[:, None] * np.array([2.0, -1.0, 3.0])
+    X0 = np.eye(4)
+    X0[:3, :3] = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix()
+    X0[:3, 3] = [10.0, -5.0, 20.0]
+    y = torch.zeros(C, R, S, dtype=torch.complex64)
+    prob = _Problem(y, k, times, log_t, torch.as_tensor(poses), torch.as_tensor(X0), 12.5, 100.0,
+                    torch.eye(4, dtype=torch.float64), maps, dv, "finufft", torch.complex64)
+    rows = torch.arange(R)
+    mask = torch.ones(R, S, dtype=torch.bool)
+    with torch.no_grad():  # data of the model at theta = 0 (a small residual: float32 differences resolve)
+        om, phi = prob.positions(torch.zeros(7, dtype=torch.float64), rows, mask)
+        pred = nufft_forward(maps * x, om, backend="finufft") * torch.polar(torch.ones_like(phi), -phi).to(
+            torch.complex64)
+        prob.y = pred.reshape(C, R, S) + 0.01 * torch.randn(C, R, S, dtype=torch.complex64, generator=gen)
+    theta = torch.tensor([1.5, 0.7, -0.4, 0.9, 0.5, -1.2, 0.8], dtype=torch.float64)  # 15 ms, deg, mm
+    th = theta.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(prob.residual(th, x, rows, mask), th)
+    g = g.detach()
+    h = 0.02  # 0.2 ms, 0.02 deg, 0.02 mm
+    for i in range(7):
+        e = torch.zeros(7, dtype=torch.float64)
+        e[i] = h
+        with torch.no_grad():
+            fd = (prob.residual(theta + e, x, rows, mask) - prob.residual(theta - e, x, rows, mask)) / (2 * h)
+        assert float(g[i]) == pytest.approx(float(fd), rel=2e-2, abs=1e-2 * float(g.abs().max())), i
+    assert float(g.abs().min()) > 1e-3 * float(g.abs().max())  # every parameter matters here
+
+
+@pytest.fixture(scope="module")
+def still(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("refine_still")
+    simulate(out, matrix=(20, 20, 12), n_coils=4, seed=4, motion="none")
+    return out
+
+
+def _recon(folder: Path, out: Path, *extra: str) -> list[str]:
+    return ["recon", str(folder / "recon.yaml"), "--out", str(out), "--iterations", "8", "-q", *extra]
+
+
+def test_without_motion_refinement_is_refused_and_the_calibration_kept(
+        still: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out, xr = tmp_path / "o.nii.gz", tmp_path / "x_refined.txt"
+    rc = main(_recon(still, out, "--refine", "clock_offset,cross_calibration", "--refined-calibration-out",
+                     str(xr)))
+    capsys.readouterr()
+    assert rc == 0
+    ref = json.loads(out.with_suffix("").with_suffix(".json").read_text())["refinement"]
+    assert ref["accepted"] is False
+    assert ref["identifiable"] == [] or "rejected" in ref["residual"]["reason"]
+    x_in = np.loadtxt(still / "xcal.txt")
+    assert np.allclose(np.loadtxt(xr), x_in, atol=1e-12)  # the initial X, unchanged
+    assert np.allclose(ref["cross_calibration_used"], x_in, atol=1e-12)
+    assert ref["clock_offset_used_s"] == pytest.approx(12.5, abs=1e-12)
+
+
+def test_refined_calibration_out_needs_refine(still: Path, tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    rc, err = one_line_error(_recon(still, tmp_path / "o.nii.gz", "--refined-calibration-out",
+                                    str(tmp_path / "x.txt")), capsys)
+    assert rc == 2 and "refined_calibration_out" in err and "refine" in err
+
+
+def test_refined_calibration_out_may_not_replace_the_input(still: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    before = (still / "xcal.txt").read_bytes()
+    rc, err = one_line_error(_recon(still, tmp_path / "o.nii.gz", "--refine", "clock_offset",
+                                    "--refined-calibration-out", str(still / "xcal.txt")), capsys)
+    assert rc == 2 and "xcal.txt" in err
+    assert (still / "xcal.txt").read_bytes() == before
+
+
+def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.TempPathFactory, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """A nodding head and a clock offset 60 ms off: the refined clock comes back within 10 ms of
+    the truth; the sidecar has the initial and refined values, the held-out residuals and test,
+    and the decision; the X file is the one used (X is not refined here)."""
+    data = tmp_path_factory.mktemp("refine_nod")
+    simulate(data, matrix=(24, 24, 12), n_coils=4, seed=2, motion="nod")
+    out, xr = tmp_path / "o.nii.gz", tmp_path / "x_refined.txt"
+    rc = main(_recon(data, out, "--refine", "clock_offset", "--clock-offset", "12.44",
+                     "--refined-calibration-out", str(xr)))
+    capsys.readouterr()
+    assert rc == 0
+    side = json.loads((tmp_path / "o.json").read_text())
+    ref = side["refinement"]
+    assert {"accepted", "initial", "refined", "delta", "identifiable", "residual", "timings_s"} <= set(ref)
+    assert ref["initial"]["clock_offset_s"] == pytest.approx(12.44)
+    assert {"held_out_before", "held_out_after", "held_out_z", "reason"} <= set(ref["residual"])
+    assert len(ref["identifiable"]) == 1  # the clock
+    assert ref["refined"]["clock_offset_s"] == pytest.approx(12.5, abs=0.01)  # the truth
+    assert ref["delta"]["rotation_deg"] == [0.0, 0.0, 0.0]  # not refined: left at the start
+    used = ref["refined"]["clock_offset_s"] if ref["accepted"] else 12.44
+    assert ref["clock_offset_used_s"] == pytest.approx(used)
+    assert side["motion"]["clock_offset_s"] == pytest.approx(used)
+    assert np.allclose(np.loadtxt(xr), np.loadtxt(data / "xcal.txt"), atol=1e-9)
