@@ -1,6 +1,6 @@
 # A single motion-corrected reconstruction. Relative paths resolve against this file's folder.
 # Run:  mocorecon recon configs/recon.yaml        (any key: --set key=value)
-kspace: ../data/scan.h5            # ISMRMRD HDF5 (opened read-only)
+kspace: ../data/scan.h5            # ISMRMRD HDF5 or Siemens twix .dat (opened read-only)
 tracking: ../data/motion.csv       # motion log (csv: time,tx,ty,tz,qw,qx,qy,qz; xpace; matrices)
 tracking_format: auto              # auto | csv | xpace | matrices
 cross_calibration: ../data/xcal.txt  # patient_from_device 4x4 (file, inline list, or identity);
@@ -14,8 +14,9 @@ motion_correction: true
 output: ../out/scan_moco.nii.gz    # .nii or .nii.gz; sidecar scan_moco.json next to it
 complex: false                     # complex64 output instead of magnitude float32
 motion_plot: ../out/scan_motion.png  # .png
-iterations: 30                     # CG iterations (>= 1)
+iterations: 100                    # CG iteration cap (>= 1)
 tolerance: 1e-6                    # CG relative residual (> 0)
+image_tolerance: 0.01              # stop when the image is within 1% of where more iterations go (0: off)
 lambda: 1.0e-3                     # Tikhonov weight relative to diag(E^H E)
 backend: auto                      # auto | finufft | cufinufft | torchkbnufft
 device: cpu                        # cpu | cuda | auto
@@ -24,3 +25,7 @@ max_states: 4
 kspace_sign: auto                  # auto (conjugate Siemens) | ismrmrd | conjugate
 prewhiten: true                    # use noise readouts when present
 calibration_size: 24               # central k-space lines for coil-map estimation
+coil_maps_method: auto             # auto (ESPIRiT with a fully sampled calibration region, else Walsh) | espirit | walsh
+virtual_coils: 0                   # SVD coil compression to N virtual coils (0: off)
+coil_compression: 0.0              # or to the fewest that keep this energy fraction (0: off)
+max_memory: auto                   # e.g. 8G; auto: 75% of the available memory / MOCORECON_JOBS

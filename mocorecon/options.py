@@ -9,7 +9,7 @@ from __future__ import annotations
 
 __all__ = [
     "BACKENDS", "CHOICES", "COIL_MAPS_FRAMES", "COIL_MAP_METHODS", "COIL_MODES", "DEVICES", "KSPACE_SIGNS",
-    "OUT_OF_RANGE", "TRACKING_FORMATS", "TRAJECTORY_UNITS",
+    "OUT_OF_RANGE", "PRECONDITIONERS", "TRACKING_FORMATS", "TRAJECTORY_UNITS",
 ]
 
 #: NUFFT backends (``auto``: the fastest one installed for the device).
@@ -31,6 +31,9 @@ OUT_OF_RANGE = ("error", "clamp")
 #: Units of a stored non-Cartesian trajectory (``auto``: normalized when ``max |traj| <= 0.5``).
 TRAJECTORY_UNITS = ("auto", "cycles_per_fov", "normalized")
 
+#: CG preconditioner (:mod:`mocorecon.operators.preconditioner`).
+PRECONDITIONERS = ("none", "circulant")
+
 #: Config key -> allowed values.
 CHOICES: dict[str, tuple[str, ...]] = {
     "tracking_format": TRACKING_FORMATS,
@@ -42,4 +45,5 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "coil_maps_frame": COIL_MAPS_FRAMES,
     "kspace_sign": KSPACE_SIGNS,
     "trajectory_units": TRAJECTORY_UNITS,
+    "preconditioner": PRECONDITIONERS,
 }

@@ -46,6 +46,8 @@ from .memory import espirit_chunk_voxels
 from .operators.cartesian import CartesianSenseOp, grid_samples
 from .operators.encoding import EncodingOperator
 from .operators.nufft import resolve_backend
+from .operators.preconditioner import circulant_preconditioner
+from .options import PRECONDITIONERS
 from .solvers.cg import cg
 
 __all__ = ["ReconOptions", "ReconResult", "reconstruct_samples", "resolve_device"]
@@ -109,6 +111,7 @@ class ReconOptions:
     toeplitz: bool = True
     calibration_size: int = 24
     density_compensation: str = "auto"
+    preconditioner: str = "none"
     coil_chunk: int = 8
     device: str = "cpu"
     dtype: torch.dtype = torch.complex64
@@ -131,6 +134,8 @@ class ReconOptions:
             raise ConfigError(f"calibration_size must be >= 2, got {self.calibration_size}")
         if self.density_compensation not in ("auto", "none", "pipe_menon"):
             raise ConfigError(f"density_compensation {self.density_compensation!r}: choose auto, none or pipe_menon")
+        if self.preconditioner not in PRECONDITIONERS:
+            raise ConfigError(f"preconditioner {self.preconditioner!r}: choose one of {', '.join(PRECONDITIONERS)}")
 
 
 @dataclass
@@ -442,9 +447,13 @@ def reconstruct_samples(
         backend_used = op.backend
     timings["operator_and_rhs_s"] = time.perf_counter() - t2
 
+    precond = None
+    if opt.preconditioner == "circulant" and isinstance(op, EncodingOperator) and opt.toeplitz:
+        precond = circulant_preconditioner(op.toeplitz_normal().kernels, im_size, lam_abs)
     t3 = time.perf_counter()
     res = cg(lambda x: normal(x) + lam_abs * x, rhs, max_iterations=opt.max_iterations,
-             tolerance=opt.tolerance, image_tolerance=opt.image_tolerance or None, callback=callback)
+             tolerance=opt.tolerance, image_tolerance=opt.image_tolerance or None, preconditioner=precond,
+             callback=callback)
     if dev.type == "cuda":  # pragma: no cover
         torch.cuda.synchronize()
     timings["cg_s"] = time.perf_counter() - t3

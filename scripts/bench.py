@@ -11,6 +11,14 @@ Every ratio is against ``floor_iter_s`` = C x (FFT + IFFT on the 2x grid), timed
 process. ``--json FILE`` writes the same figures.
 
     python scripts/bench.py [--size 64] [--json bench.json]
+
+``--operator-only`` (automatic from 256^3) times only what a large problem's CG is made of, on
+the same positions: the Toeplitz kernel build and a few applications of the normal operator,
+with smooth synthetic coil maps and a random image (no simulation, no recon), the coil chunk
+chosen to fit ``--max-memory``; it reports the peak resident memory (VmHWM) with the time per
+application. The floor is then one coil's FFT + IFFT on the 2x grid times the coils.
+
+    python scripts/bench.py --size 256 --coils 32 --max-memory 20G --no-bart --backends finufft
 """
 
 from __future__ import annotations
@@ -145,6 +153,91 @@ def run_bart(prob: dict, maps: torch.Tensor, lam_abs: float, iterations: int) ->
     return {"bart_s": wall, "bart_image": img}
 
 
+def _vm_hwm_mb() -> float:
+    """Peak resident memory of this process (VmHWM), MB; ru_maxrss where /proc is absent."""
+    try:
+        with open("/proc/self/status") as fh:
+            return next(int(line.split()[1]) / 1024 for line in fh if line.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _smooth_maps(n_coils: int, N: int, device: torch.device) -> torch.Tensor:
+    """Unit-norm smooth maps (C, N, N, N), complex64: Gaussian profiles centred on a sphere
+    around the FOV, each with a linear phase; built one coil at a time (bounded temporaries)."""
+    u = (torch.arange(N, dtype=torch.float32, device=device) - N // 2) / N
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(n_coils, 3))
+    centres = 0.6 * centres / np.linalg.norm(centres, axis=1, keepdims=True)
+    maps = torch.empty(n_coils, N, N, N, dtype=torch.complex64, device=device)
+    sos = torch.zeros(N, N, N, dtype=torch.float32, device=device)
+    for c in range(n_coils):
+        a, b, d = (float(v) for v in centres[c])
+        mag = torch.exp(-((u[:, None, None] - a) ** 2 + (u[None, :, None] - b) ** 2 + (u[None, None, :] - d) ** 2)
+                        / (2 * 0.35**2))
+        ph = 2.0 * (a * u[:, None, None] + b * u[None, :, None] + d * u[None, None, :])
+        maps[c] = torch.polar(mag, ph)
+        sos += mag**2
+    maps /= sos.sqrt()
+    return maps
+
+
+def operator_only(N: int, C: int, bound: int | None, backend: str, device: torch.device, reps: int) -> dict:
+    """Kernel build and normal-operator applications at size N with C coils (see the docstring)."""
+    from mocorecon.memory import format_bytes
+    from mocorecon.operators import ToeplitzNormal
+    from mocorecon.operators.toeplitz import toeplitz_kernel
+
+    fov = 4.0 * N
+    dv = fov / N
+    g, g2 = N**3, 8 * N**3
+    e1, e2 = torch.meshgrid(torch.arange(N), torch.arange(N), indexing="ij")
+    k = cartesian_kspace(N, N // 2, e1.reshape(-1), e2.reshape(-1), N // 2, N // 2, (fov,) * 3)
+    B = _motion(N * N, 5.0, 5.0, seed=1)
+    aug = augment_kspace(k, B)
+    del k
+    inside = grid_box_mask(aug.k_rotated, dv)
+    omega = to_rad_per_voxel(aug.k_rotated[inside], dv).T.contiguous().to(device)
+    del aug, inside
+    # chunk: maps + kernel + image vectors + the padded input and the two FFT outputs per coil
+    fixed = 8 * (C * g + g2 + 6 * g) + 24 * omega.shape[1] + 400 * 2**20
+    per_coil = 3 * 8 * g2
+    chunk = 8 if bound is None else max(0, min(8, (bound - fixed) // per_coil))
+    res: dict = {"size": N, "coils": C, "samples": int(omega.shape[1]), "coil_chunk": int(chunk),
+                 "max_memory": None if bound is None else format_bytes(bound),
+                 "estimate": format_bytes(fixed + per_coil * max(chunk, 1))}
+    if chunk == 0:
+        res["refused"] = f"needs at least {format_bytes(fixed + per_coil)}"
+        return res
+    print(f"# operator-only {N}^3, {C} coils, {omega.shape[1]} samples, coil chunk {chunk} "
+          f"(estimate {res['estimate']}, bound {res['max_memory']})", flush=True)
+    t = time.perf_counter()  # the kernel first: its NUFFT workspace is freed before the maps exist
+    kern = toeplitz_kernel(omega, (N,) * 3, backend=backend)
+    res["kernel_s"] = time.perf_counter() - t
+    res["peak_after_kernel_mb"] = _vm_hwm_mb()
+    print(f"# kernel built in {res['kernel_s']:.1f} s (peak {res['peak_after_kernel_mb']:.0f} MB)", flush=True)
+    del omega
+    t = time.perf_counter()
+    maps = _smooth_maps(C, N, device)
+    res["maps_s"] = time.perf_counter() - t
+    T = ToeplitzNormal(kern[None], maps[None], coil_chunk=int(chunk))
+    x = torch.randn(N, N, N, dtype=torch.complex64, device=device)
+    times = []
+    for i in range(reps):
+        t = time.perf_counter()
+        x = T(x)
+        x = x / x.abs().max()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t)
+        print(f"# normal operator application {i + 1}/{reps}: {times[-1]:.1f} s", flush=True)
+    res["normal_iter_s"] = min(times)
+    one = torch.randn(2 * N, 2 * N, 2 * N, dtype=torch.complex64, device=device)
+    res["floor_iter_s"] = C * _timeit(lambda: torch.fft.ifftn(torch.fft.fftn(one)), 2, device)
+    res["peak_rss_mb"] = _vm_hwm_mb()
+    return res
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=64)
@@ -156,10 +249,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fast-sim", action="store_true", help="simulate with a NUFFT (default at 128^3)")
     ap.add_argument("--no-bart", action="store_true")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--operator-only", action="store_true",
+                    help="time the kernel build and normal-operator applications only (default from 256^3)")
+    ap.add_argument("--max-memory", default=None, help="bound for --operator-only (e.g. 20G): picks the coil chunk")
+    ap.add_argument("--reps", type=int, default=3, help="normal-operator applications of --operator-only")
     args = ap.parse_args(argv)
     dev = torch.device(args.device)
     backends = args.backends.split(",") if args.backends else available_backends(dev)
     N, C = args.size, args.coils
+    if args.operator_only or N >= 256:
+        from mocorecon.memory import parse_size
+
+        bound = parse_size(args.max_memory) if args.max_memory else None
+        res = operator_only(N, C, bound, backends[0], dev, args.reps)
+        if "refused" in res:
+            print(f"refused: {res['refused']} (max memory {res['max_memory']})")
+            return 1
+        f = res["floor_iter_s"]
+        print(f"{'quantity':<32}{'seconds':>12}{'ratio':>10}")
+        for name in ("floor_iter_s", "normal_iter_s"):
+            print(f"{name:<32}{res[name]:>12.2f}{res[name] / f:>10.2f}")
+        for name in ("kernel_s", "maps_s"):
+            print(f"{name:<32}{res[name]:>12.2f}")
+        print(f"coil_chunk: {res['coil_chunk']}; estimate {res['estimate']}; max_memory {res['max_memory']}; "
+              f"peak_rss_mb: {res['peak_rss_mb']:.0f} (after the kernel build: {res['peak_after_kernel_mb']:.0f})")
+        if args.json:
+            args.json.write_text(json.dumps(res, indent=2))
+        return 0
     print(f"# mocorecon bench: {N}^3, {C} coils, {N * N} readouts x {N} samples, per-readout motion "
           f"<= 5 deg / 5 mm, {args.iterations} CG iterations, device {dev}, "
           f"{torch.get_num_threads()} threads", flush=True)

@@ -71,7 +71,7 @@ def test_every_config_key_has_a_recon_flag() -> None:
               "--coil-maps": "c.npy", "--coil-maps-frame": "reference", "--coil-maps-method": "walsh",
               "--calibration-size": "16", "--out": "o.nii", "--motion-plot": "m.png", "--image-tolerance": "0.02",
               "--virtual-coils": "4", "--coil-compression": "0.95", "--refine": "clock_offset",
-              "--refined-calibration-out": "x_refined.txt", "--max-memory": "8G"}
+              "--refined-calibration-out": "x_refined.txt", "--max-memory": "8G", "--preconditioner": "circulant"}
     argv = ["recon"] + [x for kv in values.items() for x in kv]
     argv += ["--no-prewhiten", "--no-motion-correction", "--complex", "--clamp"]
     args = cli._get_parser().parse_args(argv)

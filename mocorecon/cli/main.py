@@ -36,6 +36,7 @@ from ..options import (
     COIL_MODES,
     DEVICES,
     KSPACE_SIGNS,
+    PRECONDITIONERS,
     TRACKING_FORMATS,
     TRAJECTORY_UNITS,
 )
@@ -166,6 +167,7 @@ _FLAG_KEYS = {
     "coil_maps_frame": "coil_maps_frame", "calibration_size": "calibration_size",
     "image_tolerance": "image_tolerance", "virtual_coils": "virtual_coils", "coil_compression": "coil_compression",
     "refine": "refine", "refined_calibration_out": "refined_calibration_out", "max_memory": "max_memory",
+    "preconditioner": "preconditioner",
 }
 #: ``recon`` switch (argparse dest) -> (config key, value it sets).
 _SWITCHES = {
@@ -234,6 +236,8 @@ def _recon_parser(sub: Any) -> argparse.ArgumentParser:
                    help=f"Tikhonov weight, relative to the diagonal of E^H E {d('lambda')}")
     g.add_argument("--device", choices=DEVICES, help=f"torch device {d('device')}")
     g.add_argument("--backend", choices=BACKENDS, help=f"NUFFT backend {d('backend')}")
+    g.add_argument("--preconditioner", choices=PRECONDITIONERS,
+                   help=f"CG preconditioner: circulant (T. Chan's, from the Toeplitz kernel) {d('preconditioner')}")
     g.add_argument("--max-memory", metavar="SIZE",
                    help="memory the run may use, e.g. 8G or 500M: coils are processed in chunks to stay under "
                         "it, and a run that would need more is refused before it starts (default: auto, 75%% of "

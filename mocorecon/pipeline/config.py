@@ -102,6 +102,7 @@ class ReconConfig:
     iterations: int = 100
     tolerance: float = 1e-6
     image_tolerance: float = 0.01
+    preconditioner: str = "none"
     lambda_: float = 1e-3
     backend: str = "auto"
     device: str = "cpu"

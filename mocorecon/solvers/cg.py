@@ -67,6 +67,7 @@ def _norm(a: Tensor, dims: tuple[int, ...]) -> Tensor:
 def cg(normal_op: Callable[[Tensor], Tensor], rhs: Tensor, *, x0: Tensor | None = None,
        max_iterations: int = 30, tolerance: float = 1e-6, batch_ndim: int = 0,
        stall_iterations: int = 10, image_tolerance: float | None = None,
+       preconditioner: Callable[[Tensor], Tensor] | None = None,
        callback: Callable[[int, Tensor, Tensor], None] | None = None) -> CGResult:
     """Solve ``A x = b`` for Hermitian positive-definite ``A`` by conjugate gradients.
 
@@ -98,6 +99,10 @@ def cg(normal_op: Callable[[Tensor], Tensor], rhs: Tensor, *, x0: Tensor | None 
         A system also stops when the best residual of the last ``stall_iterations``
         iterations is no better than the best before them (checked from iteration
         ``2 * stall_iterations`` on: CG's residual need not fall every iteration).
+    preconditioner : callable, optional
+        Applies ``M^-1``, Hermitian positive definite, approximating ``A^-1`` (preconditioned
+        CG; for example :func:`mocorecon.operators.preconditioner.circulant_preconditioner`).
+        The stopping rules still use the true residual ``||b - A x|| / ||b||``.
     callback : callable, optional
         Called as ``callback(iteration, x, relative_residual)`` after every iteration.
 
@@ -122,9 +127,12 @@ def cg(normal_op: Callable[[Tensor], Tensor], rhs: Tensor, *, x0: Tensor | None 
     x = torch.zeros_like(b) if x0 is None else x0.clone().to(b.dtype) / expand(beta_safe).to(b.dtype)
     r = b - normal_op(x) if x0 is not None else b.clone()
     b_norm = torch.sqrt(_dot(b, b, dims).real).clamp_min(torch.finfo(b.real.dtype).tiny)
-    p = r.clone()
-    rs = _dot(r, r, dims).real
-    rel = torch.sqrt(rs) / b_norm
+    M = preconditioner if preconditioner is not None else (lambda v: v)
+    z = M(r) if preconditioner is not None else r
+    p = z.clone()
+    rs = _dot(r, z, dims).real  # r^H M^-1 r
+    rr = _dot(r, r, dims).real if preconditioner is not None else rs
+    rel = torch.sqrt(rr) / b_norm
     residuals = [rel.detach()]
     active = (rel > tolerance) & (beta > 0)
     updates: list[Tensor] = []
@@ -138,12 +146,15 @@ def cg(normal_op: Callable[[Tensor], Tensor], rhs: Tensor, *, x0: Tensor | None 
         if image_tolerance is not None:
             updates.append(alpha.abs() * _norm(p, dims))
         r = r - expand(alpha).to(r.dtype) * Ap
-        rs_new = _dot(r, r, dims).real
+        z = M(r) if preconditioner is not None else r
+        rs_new = _dot(r, z, dims).real
         beta_cg = torch.where(active, rs_new / torch.where(rs > 0, rs, torch.ones_like(rs)),
                               torch.zeros_like(rs))
-        p = torch.where(expand(active), r + expand(beta_cg).to(r.dtype) * p, p)
+        p = torch.where(expand(active), z + expand(beta_cg).to(r.dtype) * p, p)
         rs = torch.where(active, rs_new, rs)
-        rel = torch.sqrt(rs) / b_norm
+        rr_new = _dot(r, r, dims).real if preconditioner is not None else rs_new
+        rr = torch.where(active, rr_new, rr)
+        rel = torch.sqrt(rr) / b_norm
         residuals.append(rel.detach())
         stalled = torch.zeros_like(active)
         if it + 1 >= 2 * stall_iterations:  # the last window's best is no better than before it
