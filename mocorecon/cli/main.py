@@ -7,8 +7,9 @@ problems; ``--debug`` shows the traceback. Warnings about the input print as one
 
 SIGINT and SIGTERM stop a command cleanly (:mod:`mocorecon.signals`): temporary files are
 removed, no output is replaced, and the exit status is 130 or 143. ``batch --jobs N`` runs its
-jobs in worker processes that it stops on an interrupt (and that stop themselves when the
-parent disappears), then prints the table of what finished.
+jobs on a local Dask cluster of N worker processes, ``batch --scheduler ADDRESS`` on an existing
+one (:mod:`mocorecon.pipeline.batch`); an interrupt cancels the queued jobs and stops the running
+ones (local workers also stop when the batch disappears), then the table of what finished prints.
 """
 
 from __future__ import annotations
@@ -17,9 +18,7 @@ import argparse
 import dataclasses
 import logging
 import os
-import signal
 import sys
-import threading
 import time
 import traceback
 import warnings
@@ -338,13 +337,22 @@ def _batch_parser(sub: Any) -> argparse.ArgumentParser:
                        description="Run the jobs of a batch file (shared 'defaults', a list of 'jobs'). Every job "
                                    "is validated, and duplicate outputs refused, before the first one runs; a job "
                                    "whose data fail at run time fails alone. Prints a table of every job's outcome "
-                                   "and time.",
+                                   "and time. --jobs N runs N jobs at once on a local Dask cluster; --scheduler "
+                                   "submits them to an existing one, whose workers need the inputs and outputs on a "
+                                   "shared filesystem and the same mocorecon version.",
                        epilog=_examples("mocorecon batch configs/batch.yaml",
                                         "mocorecon batch jobs.yaml --jobs 4 --resume",
+                                        "mocorecon batch jobs.yaml --scheduler tcp://node07:8786",
+                                        "mocorecon batch jobs.yaml --scheduler ~/scheduler.json   # a scheduler file",
                                         "mocorecon batch jobs.yaml --set iterations=10 --set device=cuda"),
                        formatter_class=_HelpFormatter)
     p.add_argument("jobs_file", type=Path, metavar="JOBS.yaml")
-    p.add_argument("--jobs", type=_positive_int, default=1, metavar="N", help="jobs run in parallel (processes, >= 1)")
+    p.add_argument("--jobs", type=_positive_int, default=None, metavar="N",
+                   help="jobs run at once (default: 1, in this process); N > 1 starts a local Dask cluster of N "
+                        "single-threaded worker processes, each job with cores/N torch and finufft threads")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="submit the jobs to an existing Dask cluster: its scheduler's address (tcp://host:8786) "
+                        "or a scheduler file")
     p.add_argument("--resume", action="store_true",
                    help="skip jobs whose outputs were made from the same parameters, inputs and version")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key in every job")
@@ -354,151 +362,6 @@ def _batch_parser(sub: Any) -> argparse.ArgumentParser:
 
 #: One job's outcome: (status, detail, seconds it ran or None).
 _Outcome = tuple[str, str, float | None]
-
-
-def _run_job(cfg: Any, progress: Callable[..., None] | None = None, debug: bool = False) -> _Outcome:
-    """Run one job; returns (status, detail, seconds). Never raises an error (a batch reports
-    every failure); an interrupt (:class:`KeyboardInterrupt`) propagates."""
-    from ..pipeline.run import reconstruct
-
-    t = time.perf_counter()
-    try:
-        res = reconstruct(cfg, write=True, progress=progress)
-        return "ok", str(res.outputs[0]), time.perf_counter() - t
-    except MocoreconError as exc:
-        return "failed", str(exc), time.perf_counter() - t
-    except Exception as exc:  # noqa: BLE001 - a batch reports every failure and goes on
-        if debug:
-            traceback.print_exc()
-        return "failed", f"{type(exc).__name__}: {exc}", time.perf_counter() - t
-
-
-def _watch_parent(parent_pid: int) -> None:
-    """Stop this worker (SIGTERM to itself, so it cleans up) when its parent is gone."""
-    try:  # Linux: the kernel sends SIGTERM when the parent dies
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-    def watch() -> None:
-        while True:
-            if os.getppid() != parent_pid:
-                os.kill(os.getpid(), signal.SIGTERM)
-                return
-            time.sleep(0.5)
-
-    threading.Thread(target=watch, name="mocorecon-parent-watch", daemon=True).start()
-    if os.getppid() != parent_pid:  # died before the watch started
-        os.kill(os.getpid(), signal.SIGTERM)
-
-
-def _worker(conn: Any, parent_pid: int, n_jobs: int = 1) -> None:
-    """A batch worker process: runs the jobs its parent sends, one at a time, until ``None``.
-
-    SIGINT is ignored (a terminal's Ctrl-C reaches the whole process group; the parent decides);
-    SIGTERM from the parent raises :class:`Interrupted`, which removes the job's temporaries.
-    """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    os.environ["MOCORECON_JOBS"] = str(n_jobs)  # max_memory auto: a share of the memory per job
-    warnings.showwarning = _warning_printer(Progress())
-    with signals_as_exceptions():
-        _watch_parent(parent_pid)
-        try:
-            while True:
-                msg = conn.recv()
-                if msg is None:
-                    return
-                name, cfg = msg
-                conn.send((name, *_run_job(cfg)))
-        except (KeyboardInterrupt, EOFError, BrokenPipeError):
-            return
-        finally:
-            conn.close()
-
-
-class _Pool:
-    """At most ``n`` spawned worker processes that take jobs one at a time (see :func:`_worker`)."""
-
-    def __init__(self, n: int) -> None:
-        import multiprocessing
-
-        self.n = n
-        # spawn, not fork: a forked child of a process with OpenMP/torch threads can hang
-        self.ctx = multiprocessing.get_context("spawn")
-        self.idle: list[tuple[Any, Any]] = []
-        self.busy: dict[Any, tuple[Any, str]] = {}  # conn -> (process, job name)
-        self.started: dict[str, float] = {}  # job name -> when it was sent
-
-    def _start(self) -> tuple[Any, Any]:
-        parent_end, child_end = self.ctx.Pipe()
-        proc = self.ctx.Process(target=_worker, args=(child_end, os.getpid(), self.n), daemon=True,
-                                name="mocorecon-batch-worker")
-        proc.start()
-        child_end.close()
-        return proc, parent_end
-
-    def submit(self, name: str, cfg: Any) -> None:
-        proc, conn = self.idle.pop() if self.idle else self._start()
-        conn.send((name, cfg))
-        self.busy[conn] = (proc, name)
-        self.started[name] = time.perf_counter()
-
-    def can_take(self) -> bool:
-        return len(self.busy) < self.n
-
-    def wait(self, timeout: float = 0.5) -> list[tuple[str, str, str, float | None]]:
-        """Finished jobs as (name, status, detail, seconds); a dead worker fails its job."""
-        from multiprocessing.connection import wait
-
-        done: list[tuple[str, str, str, float | None]] = []
-        sentinels = {proc.sentinel: conn for conn, (proc, _) in self.busy.items()}
-        for ready in wait([*self.busy, *sentinels], timeout=timeout):
-            conn = sentinels.get(ready, ready)
-            if conn not in self.busy:
-                continue
-            proc, name = self.busy[conn]
-            try:
-                got = conn.recv() if conn.poll() else None
-            except (EOFError, OSError):
-                got = None
-            del self.busy[conn]
-            if got is not None:
-                done.append(got)
-                self.idle.append((proc, conn))
-            else:
-                proc.join(timeout=5)
-                done.append((name, "failed", f"worker died (exit code {proc.exitcode}; out of memory?)",
-                             time.perf_counter() - self.started.get(name, time.perf_counter())))
-                conn.close()
-        return done
-
-    def running(self) -> list[str]:
-        return [name for _, name in self.busy.values()]
-
-    def stop(self) -> None:
-        """Stop every worker: idle ones are told to exit, busy ones get SIGTERM (they remove
-        their temporaries), then SIGKILL after 10 s."""
-        for _proc, conn in self.idle:
-            try:
-                conn.send(None)
-            except OSError:
-                pass
-        procs = [proc for proc, _ in self.idle] + [proc for proc, _ in self.busy.values()]
-        for proc, _ in self.busy.values():
-            proc.terminate()
-        deadline = time.monotonic() + 10.0
-        for proc in procs:
-            proc.join(timeout=max(0.1, deadline - time.monotonic()))
-            if proc.is_alive():
-                proc.kill()
-                proc.join(timeout=5)
-        for conn in [c for _, c in self.idle] + list(self.busy):
-            conn.close()
-        self.idle.clear()
-        self.busy.clear()
 
 
 def _validate_batch(jobs: list[Any]) -> dict[str, _Outcome]:
@@ -525,8 +388,14 @@ def _validate_batch(jobs: list[Any]) -> dict[str, _Outcome]:
 
 def _cmd_batch(args: argparse.Namespace, progress: Progress) -> int:
     from ..io.outputs import remove_temporaries, up_to_date
+    from ..pipeline.batch import DaskBatch, run_job, scheduler_kwargs
     from ..pipeline.config import load_batch, parse_override
 
+    if args.scheduler is not None and args.jobs is not None:
+        raise ConfigError("batch: give --jobs or --scheduler, not both (an existing cluster's workers decide how "
+                          "many jobs run at once)")
+    if args.scheduler is not None:
+        scheduler_kwargs(args.scheduler)  # a malformed address is refused before anything runs
     t_batch = time.perf_counter()
     ov = dict(parse_override(s) for s in args.set)
     jobs = load_batch(args.jobs_file, ov)
@@ -550,20 +419,27 @@ def _cmd_batch(args: argparse.Namespace, progress: Progress) -> int:
         fill = int(20 * done / max(n, 1))
         progress.line(f"batch [{'#' * fill}{'.' * (20 - fill)}] {done}/{n} jobs", final=done == n)
 
-    bar()
     interrupted: BaseException | None = None
     queue = list(todo)
     running: list[str] = []
     started = time.perf_counter()
-    pool = _Pool(args.jobs) if args.jobs > 1 and len(todo) > 1 else None
+    n_jobs = args.jobs or 1
+    # --jobs 1 (and a single job to run) stays in this process: no cluster to start
+    cluster = None
+    if todo and (args.scheduler is not None or (n_jobs > 1 and len(todo) > 1)):
+        cluster = DaskBatch(args.scheduler, min(n_jobs, len(todo)), debug=args.debug, verbose=args.verbose > 0)
     try:
-        if pool is not None:
-            while queue or pool.busy:
-                while queue and pool.can_take():
-                    job = queue.pop(0)
-                    pool.submit(job.name, job.config)
-                for name, status, detail, seconds in pool.wait():
+        if cluster is not None:  # a scheduler that cannot be reached, or another version: refused here
+            cluster.start(progress.message)
+        bar()
+        if cluster is not None:
+            submit, queue = queue, []  # a job not submitted when a signal comes is reported 'cancelled'
+            cluster.submit([(job.name, job.config) for job in submit])
+            while cluster.busy:
+                for name, status, detail, seconds, notes in cluster.wait():
                     results[name] = (status, detail, seconds)
+                    for note in notes:
+                        progress.message(f"mocorecon: warning: {name}: {' '.join(note.split())}")
                     bar()
         else:
             while queue:
@@ -571,7 +447,7 @@ def _cmd_batch(args: argparse.Namespace, progress: Progress) -> int:
                 running = [job.name]
                 started = time.perf_counter()
                 label = f"[{job.name}]"
-                results[job.name] = _run_job(
+                results[job.name] = run_job(
                     job.config, lambda s, it, tot, rel, label=label: progress.cg(f"{label} {s}", it, tot, rel),
                     args.debug)
                 running = []
@@ -579,23 +455,25 @@ def _cmd_batch(args: argparse.Namespace, progress: Progress) -> int:
     except KeyboardInterrupt as exc:  # SIGINT or SIGTERM (Interrupted): stop, clean up, report
         interrupted = exc
     except BaseException:
-        if pool is not None:
-            pool.stop()
+        if cluster is not None:
+            with ignored_signals():
+                cluster.close()
         raise
     with ignored_signals():  # a second Ctrl-C must not cut the cleanup or the report short
         if interrupted is not None:
-            if pool is not None:
-                running = pool.running()
-                pool.stop()
             what = interrupted.args[0] if isinstance(interrupted, Interrupted) else "SIGINT"
+            if cluster is not None:
+                stopped, notes = cluster.stop(what)
+                results.update({name: o for name, o in stopped.items() if name not in results})
+                for note in notes:
+                    progress.message(f"mocorecon: warning: {' '.join(note.split())}")
             for name in running:
                 remove_temporaries(by_name[name].config)
-                since = pool.started.get(name, started) if pool is not None else started
-                results[name] = ("interrupted", f"stopped by {what}", time.perf_counter() - since)
+                results[name] = ("interrupted", f"stopped by {what}", time.perf_counter() - started)
             for job in queue:
                 results[job.name] = ("cancelled", "not started", None)
-        elif pool is not None:
-            pool.stop()
+        if cluster is not None:
+            cluster.close()
         return _batch_report(jobs, results, progress, interrupted, time.perf_counter() - t_batch)
 
 
