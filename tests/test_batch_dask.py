@@ -13,17 +13,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+import distributed  # a dependency of mocorecon
 import pytest
 from safety_helpers import hidden_files, make_dataset, one_line_error, run_cli
 
-distributed = pytest.importorskip("distributed")
-
-from mocorecon import __version__  # noqa: E402
-from mocorecon.pipeline import batch as dask_batch  # noqa: E402
-
-# Dask's own noise, narrowly: sockets and event loops it closes late, and its note that a
-# worker's task was cancelled while it ran
-pytestmark: list[Any] = []
+from mocorecon import __version__
+from mocorecon.pipeline import batch as dask_batch
 
 
 @pytest.fixture(scope="module")
@@ -32,20 +27,30 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def cluster() -> Any:
+def cluster(tmp_path_factory: pytest.TempPathFactory) -> Any:
     """A scheduler and two single-threaded worker processes on 127.0.0.1, as a user would start
-    them (``dask scheduler`` / ``dask worker``); the batch connects to them by address."""
+    them (``dask scheduler --scheduler-file`` / ``dask worker``); the batch connects to them by
+    address or by the scheduler file, which the scheduler writes when it starts (the file that
+    ``Client.write_scheduler_file`` writes after tasks ran can fail: the workers' metrics then have
+    tuple keys, which ``json`` refuses)."""
     import logging
 
     quiet = logging.getLogger("distributed")  # its own handler, on pytest's captured stderr
     level = quiet.level
     quiet.setLevel(logging.ERROR)
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                  dashboard_address=None, memory_limit=0, silence_logs=logging.ERROR) as lc, \
-            distributed.Client(lc, set_as_default=False) as client:
-        client.wait_for_workers(2)
-        yield lc, client
-    quiet.setLevel(level)
+    sched_file = tmp_path_factory.mktemp("dask") / "scheduler.json"
+    try:
+        # the scheduler's HTTP server on a free port: dashboard_address=None means 8787, and
+        # when that is taken Dask warns (an error here) and leaves a socket unclosed
+        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                      dashboard_address="127.0.0.1:0",
+                                      scheduler_kwargs={"dashboard": False, "scheduler_file": str(sched_file)},
+                                      memory_limit=0, silence_logs=logging.ERROR) as lc, \
+                distributed.Client(lc, set_as_default=False) as client:
+            client.wait_for_workers(2)
+            yield lc, client, sched_file
+    finally:
+        quiet.setLevel(level)
 
 
 def _jobs(folder: Path, data: Path, lines: list[str]) -> Path:
@@ -66,10 +71,10 @@ def _three_jobs(folder: Path, data: Path) -> Path:
 
 def test_scheduler_runs_three_jobs_one_broken(dataset: Path, cluster: Any, tmp_path: Path,
                                               capsys: pytest.CaptureFixture[str]) -> None:
-    lc, client = cluster
+    lc, client, sched_file = cluster
     jobs = _three_jobs(tmp_path, dataset)
-    rc, out, _ = run_cli(["batch", jobs, "--scheduler", lc.scheduler_address], capsys)
-    assert rc == 1, out
+    rc, out, err = run_cli(["batch", jobs, "--scheduler", lc.scheduler_address], capsys)
+    assert rc == 1, out + err
     assert (tmp_path / "o1.nii.gz").exists() and (tmp_path / "o3.nii.gz").exists()
     assert not (tmp_path / "o2.nii.gz").exists() and hidden_files(tmp_path) == []
     assert "3 jobs: 2 ok, 1 failed (broken)" in out
@@ -77,11 +82,12 @@ def test_scheduler_runs_three_jobs_one_broken(dataset: Path, cluster: Any, tmp_p
     assert "failed" in row and "missing.h5" in row
     side = json.loads((tmp_path / "o1.json").read_text())
     assert side["GeneratedBy"][0]["Version"] == __version__ and side["provenance"]["config_sha256"]
+    # the workers that ran a job were told how many run at once on their host (memory_bound)
+    told = {v for v in client.run(lambda: os.environ.get("MOCORECON_JOBS")).values() if v is not None}
+    assert told == {"2"}
     # --resume through a scheduler file: the two outputs are up to date, the broken job fails again
-    sched_file = tmp_path / "scheduler.json"
-    client.write_scheduler_file(str(sched_file))
-    rc, out, _ = run_cli(["batch", jobs, "--scheduler", sched_file, "--resume"], capsys)
-    assert rc == 1 and "3 jobs: 2 skipped (up to date), 1 failed (broken)" in out, out
+    rc, out, err = run_cli(["batch", jobs, "--scheduler", sched_file, "--resume"], capsys)
+    assert rc == 1 and "3 jobs: 2 skipped (up to date), 1 failed (broken)" in out, out + err
 
 
 def test_local_cluster_with_two_workers(dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
@@ -91,24 +97,26 @@ def test_local_cluster_with_two_workers(dataset: Path, tmp_path: Path, monkeypat
 
     def probe_then_close(self: dask_batch.DaskBatch) -> None:  # what the workers were given
         if self.client is not None:
-            seen["workers"] = self.client.run(lambda: (os.environ.get("OMP_NUM_THREADS"), os.getpid()))
+            seen["workers"] = self.client.run(lambda: (os.environ.get("OMP_NUM_THREADS"), os.getpid(),
+                                                       os.environ.get("MOCORECON_JOBS")))
             seen["threads"] = self.threads
         close(self)
 
     monkeypatch.setattr(dask_batch.DaskBatch, "close", probe_then_close)
     jobs = _three_jobs(tmp_path, dataset)
-    rc, out, _ = run_cli(["batch", jobs, "--jobs", "2"], capsys)
-    assert rc == 1 and "3 jobs: 2 ok, 1 failed (broken)" in out, out
+    rc, out, err = run_cli(["batch", jobs, "--jobs", "2"], capsys)
+    assert rc == 1 and "3 jobs: 2 ok, 1 failed (broken)" in out, out + err
     assert (tmp_path / "o1.nii.gz").exists() and (tmp_path / "o3.nii.gz").exists()
     workers = seen["workers"]
-    assert len(workers) == 2 and len({pid for _, pid in workers.values()} | {os.getpid()}) == 3
+    assert len(workers) == 2 and len({pid for _, pid, _ in workers.values()} | {os.getpid()}) == 3
     assert seen["threads"] == dask_batch.threads_per_job(2)
-    assert {omp for omp, _ in workers.values()} == {str(seen["threads"])}
+    assert {omp for omp, _, _ in workers.values()} == {str(seen["threads"])}
+    assert {jobs for _, _, jobs in workers.values()} == {"2"}  # set before the workers started
 
 
 def test_worker_with_another_version_is_refused(dataset: Path, cluster: Any, tmp_path: Path,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
-    lc, client = cluster
+    lc, client, _ = cluster
     jobs = _three_jobs(tmp_path, dataset)
     worker = sorted(client.nthreads())[0]
     client.run(lambda: setattr(__import__("mocorecon"), "__version__", "0.0.1-other"), workers=[worker])
@@ -174,7 +182,7 @@ def _restore_solver() -> Any:
 
 def test_interrupt_cancels_queued_and_stops_running_jobs(dataset: Path, cluster: Any, tmp_path: Path,
                                                          capsys: pytest.CaptureFixture[str]) -> None:
-    lc, client = cluster
+    lc, client, _ = cluster
     mark = tmp_path / "mark"
     mark.mkdir()
     out_dir = tmp_path / "out"
@@ -193,15 +201,15 @@ def test_interrupt_cancels_queued_and_stops_running_jobs(dataset: Path, cluster:
     try:
         sender.start()
         t0 = time.monotonic()
-        rc, out, _ = run_cli(["batch", jobs, "--scheduler", lc.scheduler_address], capsys)
+        rc, out, err = run_cli(["batch", jobs, "--scheduler", lc.scheduler_address], capsys)
         sender.join(5)
     finally:
         client.run(_restore_solver())
-    assert rc == 130, out
+    assert rc == 130, out + err
     assert out.count("stopped by SIGINT") == 2 and "cancelled" in out and "not finished" in out, out
     assert time.monotonic() - t0 < 30
     assert not list(out_dir.glob("*.nii.gz")) and hidden_files(out_dir) == []
     # the cluster is not ours: it stays up, with both workers, and takes the next batch
     assert len(client.nthreads()) == 2
-    rc, out, _ = run_cli(["batch", jobs, "--scheduler", lc.scheduler_address], capsys)
-    assert rc == 0 and "3 jobs: 3 ok" in out, out
+    rc, out, err = run_cli(["batch", jobs, "--scheduler", lc.scheduler_address], capsys)
+    assert rc == 0 and "3 jobs: 3 ok" in out, out + err

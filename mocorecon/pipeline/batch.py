@@ -5,7 +5,11 @@ its own process (:mod:`mocorecon.cli.main`); then it runs the jobs in that proce
 or submits them, one Dask task each, to a ``LocalCluster`` of N single-threaded worker processes
 that it starts (``--jobs N``) or to an existing cluster (``--scheduler ADDRESS``). A task runs one
 job through :func:`run_job`, that is through the same atomic output path as ``recon``, and returns
-its outcome; a job that fails fails alone.
+its outcome; a job that fails fails alone. Each job's worker process has ``MOCORECON_JOBS`` set to
+the number of jobs that run at once on its host (N on a local cluster; on an external one, the
+task slots of the workers on that host when the batch started), which divides the automatic
+memory bound (:func:`mocorecon.memory.memory_bound`), and cores / that number torch and finufft
+threads on an external cluster (cores / N on a local one).
 
 The workers need the inputs and the outputs on a filesystem they share with the submitting
 machine, and the same mocorecon version: :meth:`DaskBatch.start` asks every worker for its
@@ -110,9 +114,13 @@ class _Task:
     key: str
     name: str
     version: str  # the submitting mocorecon's
-    threads: int | None  # None: the worker's cores / its task slots
+    threads: int | None  # None: the worker's cores / the jobs run at once on its host
     inputs: tuple[str, ...]  # input files the submitting machine sees
     debug: bool = False
+    #: (host, task slots of the workers there): the jobs run at once on a host, which
+    #: ``MOCORECON_JOBS`` tells :func:`mocorecon.memory.memory_bound` (a host not listed, a
+    #: worker that joined later: its own slots)
+    jobs_by_host: tuple[tuple[str, int], ...] = ()
 
 
 def _hook_exit() -> None:
@@ -146,6 +154,22 @@ def _set_threads(n: int) -> None:
 
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
+
+
+def _host(address: str) -> str:
+    from distributed.comm import get_address_host
+
+    try:
+        return str(get_address_host(address))
+    except Exception:  # noqa: BLE001 - an address Dask cannot parse: its own host
+        return address
+
+
+def _jobs_on_host(worker: Any, jobs_by_host: Sequence[tuple[str, int]]) -> int:
+    """The jobs that run at once on this worker's host: the task slots of the workers there
+    when the batch started, at least this worker's own."""
+    own = max(1, int(getattr(worker.state, "nthreads", 1) or 1))
+    return max(own, dict(jobs_by_host).get(_host(worker.address), own))
 
 
 def _still_wanted(worker: Any, key: str) -> bool:
@@ -185,7 +209,9 @@ def _worker_job(task: _Task, cfg: Any) -> tuple[str, str, float | None, list[str
         _RUNNING[task.key] = (task.batch_id, cfg, time.perf_counter())
     t0 = time.perf_counter()
     try:
-        _set_threads(task.threads or threads_per_job(getattr(worker.state, "nthreads", 1) or 1))
+        jobs = _jobs_on_host(worker, task.jobs_by_host)
+        os.environ["MOCORECON_JOBS"] = str(jobs)  # memory_bound: the available memory / the jobs at once
+        _set_threads(task.threads or threads_per_job(jobs))
 
         def check(*_: Any) -> None:
             what = _STOPPED.get(task.batch_id)
@@ -367,12 +393,16 @@ class DaskBatch:
         if self.scheduler is None:
             n = self.threads or 1
             env = {v: str(n) for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+            env["MOCORECON_JOBS"] = str(self.n_workers)  # memory_bound: the available memory / N
             # a job that kills its worker (out of memory) fails; it is not run again elsewhere
             with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
                 self.cluster = distributed.LocalCluster(
                     n_workers=self.n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                    dashboard_address=None, memory_limit=0, silence_logs=logging.getLogger("distributed").level,
-                    env=env)
+                    # no dashboard; the scheduler's HTTP server (which starts anyway) on a free
+                    # port of 127.0.0.1: dashboard_address=None would mean port 8787, and when that
+                    # is taken (another cluster) Dask warns and binds another
+                    dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False},
+                    memory_limit=0, silence_logs=logging.getLogger("distributed").level, env=env)
             self.client = distributed.Client(self.cluster, set_as_default=False)
             self.client.register_plugin(_local_worker_plugin())
         else:
@@ -412,10 +442,14 @@ class DaskBatch:
         from ..io.outputs import input_files
 
         n = len(jobs)
+        by_host: dict[str, int] = {}
+        for addr, slots in self.client.nthreads().items():
+            by_host[_host(addr)] = by_host.get(_host(addr), 0) + int(slots)
+        jobs_by_host = tuple(sorted(by_host.items()))
         for i, (name, cfg) in enumerate(jobs):
             key = f"mocorecon-{self.batch_id}-{i}"
             inputs = tuple(str(p) for k, p in input_files(cfg).items() if k != "config" and os.path.exists(p))
-            task = _Task(self.batch_id, key, name, __version__, self.threads, inputs, self.debug)
+            task = _Task(self.batch_id, key, name, __version__, self.threads, inputs, self.debug, jobs_by_host)
             self.names[key] = name
             self.configs[key] = cfg
             self.futures[key] = self.client.submit(_worker_job, task, cfg, key=key, pure=False, priority=n - i,
@@ -478,8 +512,8 @@ class DaskBatch:
         for per_worker in (got or {}).values():
             running.update(per_worker)
         queued = [key for key, fut in self.futures.items() if key not in running and not fut.done()]
-        _call_with_timeout(lambda: self.client.cancel([self.futures[k] for k in queued],
-                                                      reason=f"mocorecon batch stopped by {what}"), 5.0)
+        # (no reason=: Client.cancel of the distributed releases of early 2024 takes none)
+        _call_with_timeout(lambda: self.client.cancel([self.futures[k] for k in queued]), 5.0)
         for key in queued:
             out[self.names[key]] = ("cancelled", "not started", None)
             self.futures.pop(key)
