@@ -1,9 +1,10 @@
 """How much memory a reconstruction needs, estimated from its sizes before any allocation.
 
 The estimate is the resident memory of the process when the data have been read
-(``baseline``), plus the data as read and whitened (``raw_bytes``), plus a model of the peak of
-one solve (one volume in 3D, one slice in 2D), in complex64 units (8 bytes) of ``G`` (voxels of
-the solve grid) and ``G2 = 2**ndim * G`` (the Toeplitz grid)::
+(``baseline``, the data as read included), plus the whitened copy of the data
+(``raw_bytes``), plus a model of the peak of one solve (one volume in 3D, one slice in 2D),
+in complex64 units (8 bytes) of ``G`` (voxels of the solve grid) and ``G2 = 2**ndim * G``
+(the Toeplitz grid)::
 
     8 * (G2 * (31 + 1.5 * coil_chunk + 1.5 * n_states) + 10 * n_coils * G)
       + n_samples * (8 * n_coils + 20)
@@ -27,7 +28,7 @@ import os
 from collections.abc import Sequence
 
 __all__ = ["OVERHEAD", "available_memory_bytes", "estimate_recon_bytes", "format_bytes", "parse_size",
-           "memory_bound", "plan_coil_chunk", "process_rss_bytes", "espirit_chunk_voxels"]
+           "memory_bound", "plan_coil_chunk", "process_rss_bytes", "espirit_chunk_voxels", "jobs_from_environment"]
 
 #: Margin over the fitted model (see the module docstring).
 OVERHEAD = 1.15  # applied as * 115 // 100
@@ -55,7 +56,8 @@ def estimate_recon_bytes(grid: Sequence[int], n_coils: int, n_samples: int, n_st
     coil_chunk : int
         Coils the Toeplitz operator and the NUFFTs process together.
     raw_bytes : int
-        The data as read and whitened (counted once, outside the overhead factor).
+        The whitened copy of the data (outside the overhead factor; the data as read are in
+        the caller's baseline).
 
     Returns
     -------
@@ -108,7 +110,7 @@ def parse_size(text: str | int | float) -> int:
             value, unit = float(t[:i]), t[i:]
         except ValueError:
             raise ValueError(f"{text!r}: a size such as 8G, 512M or a number of bytes") from None
-    if unit not in _UNITS or not math.isfinite(value) or value <= 0:
+    if unit not in _UNITS or not math.isfinite(value) or value * _UNITS[unit] < 1:
         raise ValueError(f"{text!r}: a size such as 8G, 512M or a number of bytes")
     return int(value * _UNITS[unit])
 
@@ -124,14 +126,26 @@ def process_rss_bytes() -> int:
 
 def memory_bound(setting: str | int | float | None, jobs: int | None = None) -> int | None:
     """The bound in bytes: an explicit size, or (``auto``/None) 75% of the memory available
-    divided by the number of parallel jobs (``MOCORECON_JOBS``, set by ``batch --jobs N``)."""
+    now divided by the number of parallel jobs (``MOCORECON_JOBS``, set by ``batch --jobs N``).
+    The automatic bound is on what the run may still add: the caller adds what the process
+    already holds (:func:`mocorecon.pipeline.run._check_raw`)."""
     if setting not in (None, "auto"):
         return parse_size(setting)  # type: ignore[arg-type]
     have = available_memory_bytes()
     if have is None:
         return None
-    n = jobs if jobs is not None else max(1, int(os.environ.get("MOCORECON_JOBS", "1") or 1))
+    n = jobs if jobs is not None else jobs_from_environment()
     return int(0.75 * have / max(1, n))
+
+
+def jobs_from_environment() -> int:
+    """``MOCORECON_JOBS`` as a count of parallel jobs (1 when unset or not a positive integer)."""
+    text = os.environ.get("MOCORECON_JOBS", "").strip()
+    try:
+        n = int(text) if text else 1
+    except ValueError:
+        return 1
+    return max(1, n)
 
 
 def plan_coil_chunk(bound: int | None, grid: Sequence[int], n_coils: int, n_samples: int, n_states: int,

@@ -17,8 +17,9 @@ camera log with a cross-calibration and a clock offset) with moderate intra-scan
   beat.
 
 NRMSE: least-squares-scaled, against the analytic truth, inside ``|truth| > 1%`` (the
-validation suite's metric). BART's image is matched to the truth over the 8 axis flips (its
-FFT sign convention may mirror the image) before scoring.
+validation suite's metric). BART's image is matched to the truth over the axis mirrors
+(``i -> N-1-i`` and ``i -> -i mod N``: its FFT sign convention may mirror the image) before
+scoring, the best match counting.
 
     python scripts/bench_cli.py [--size 64] [--coils 8] [--no-bart] [--json out.json]
 """
@@ -168,7 +169,15 @@ def main(argv: list[str] | None = None) -> int:
         print("# running bart ecalib + pics", flush=True)
         b = run_bart(config, args.bart_iterations, 1e-3)
         img = np.abs(b.pop("image"))
-        best = min(nrmse(img[tuple(slice(None, None, -1) if f else slice(None) for f in flips)], truth)
+        def mirrored(flips: tuple[int, ...]) -> np.ndarray:  # index i -> -i (mod n) on the flipped axes
+            out = img
+            for ax, f in enumerate(flips):
+                if f:
+                    out = np.roll(np.flip(out, ax), 1, ax)
+            return out
+
+        best = min(min(nrmse(mirrored(flips), truth), nrmse(img[tuple(slice(None, None, -1) if f else slice(None)
+                                                                       for f in flips)], truth))
                    for flips in itertools.product([0, 1], repeat=3))
         res.update(b)
         res["bart_total_s"] = b["bart_ecalib_s"] + b["bart_pics_s"]

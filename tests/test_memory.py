@@ -21,7 +21,7 @@ def test_sizes_parse_in_binary_units(text: str | int, value: int) -> None:
     assert parse_size(text) == value
 
 
-@pytest.mark.parametrize("text", ["lots", "-1G", "0", "8Q", "", "nanG", True])
+@pytest.mark.parametrize("text", ["lots", "-1G", "0", "0.5", "8Q", "", "nanG", True])
 def test_bad_sizes_are_refused(text: str | bool) -> None:
     with pytest.raises(ValueError, match="a size such as"):
         parse_size(text)
@@ -35,6 +35,8 @@ def test_auto_bound_is_a_share_of_the_available_memory(monkeypatch: pytest.Monke
     monkeypatch.setenv("MOCORECON_JOBS", "4")
     assert memory_bound("auto") == 3 * 2**30
     assert memory_bound("2G") == 2 * 2**30  # an explicit size is not divided
+    monkeypatch.setenv("MOCORECON_JOBS", "abc")  # not a count: one job
+    assert memory_bound("auto") == 12 * 2**30
 
 
 def test_the_coil_chunk_shrinks_to_fit_and_none_fits_below_the_minimum() -> None:

@@ -114,7 +114,7 @@ def signal_subspace(calib: Tensor, kernel: int, threshold: float) -> tuple[Tenso
         A = calibration_matrix(y[:, w0 : w1 + ks[0] - 1], kernel)
         gram += A.conj().T @ A  # (C k^d, C k^d) = V S^2 V^H
     evals, evecs = torch.linalg.eigh(gram)
-    evals = evals.to(torch.float64)
+    evals, evecs = evals.to(torch.float64), evecs.to(torch.complex128)
     evals = evals.flip(0).clamp_min(0)
     evecs = evecs.flip(1)
     top = float(evals[0]) if evals.numel() else 0.0
@@ -217,12 +217,12 @@ def espirit_maps(calib: Tensor, im_size: Sequence[int], *, kernel: int = 6, thre
     # H's coefficients, exactly, from its values on an L^d grid (L = 2k - 1 avoids aliasing).
     Ls = [2 * k - 1 for k in ks]
     dims = tuple(range(2, 2 + nd))
-    Hs = torch.zeros(*Ls, C, C, dtype=torch.complex64, device=dev)
-    k_step = max(1, (1 << 22) // (C * math.prod(Ls)))  # kernels per slab (~32 MB of pad)
+    Hs = torch.zeros(*Ls, C, C, dtype=torch.complex128, device=dev)
+    k_step = max(1, (1 << 21) // (C * math.prod(Ls)))  # kernels per slab (~32 MB of pad)
     for n0 in range(0, n_k, k_step):
         part = kernels[n0 : n0 + k_step]
-        pad = torch.zeros(part.shape[0], C, *Ls, dtype=torch.complex64, device=dev)
-        pad[(slice(None), slice(None), *[slice(0, k) for k in ks])] = part.to(torch.complex64)
+        pad = torch.zeros(part.shape[0], C, *Ls, dtype=torch.complex128, device=dev)
+        pad[(slice(None), slice(None), *[slice(0, k) for k in ks])] = part
         F = torch.fft.ifftn(pad, dim=dims, norm="forward")  # F_nc[j] = sum_p VH[n,c,p] e^{+i 2 pi p j / L}
         Hs += torch.einsum("nc...,nd...->...cd", F, F.conj())
     Hs /= math.prod(ks)  # (*L, C, C)

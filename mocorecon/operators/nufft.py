@@ -103,7 +103,8 @@ class _Plans:
 class _FinufftPlans(_Plans):
     """finufft on the CPU, through numpy."""
 
-    def __init__(self, im_size: tuple[int, ...], omega: Tensor, eps: float, dtype: torch.dtype):
+    def __init__(self, im_size: tuple[int, ...], omega: Tensor, eps: float, dtype: torch.dtype,
+                 upsampfac: float | None = None):
         import finufft
 
         super().__init__(im_size, eps, dtype)
@@ -114,6 +115,8 @@ class _FinufftPlans(_Plans):
         # Threads cost more than they bring on tiny problems (milliseconds per call).
         small = len(self.points[0]) * math.prod(im_size) < 2e6
         self.opts = {"nthreads": 1} if small else {}
+        if upsampfac is not None:
+            self.opts["upsampfac"] = float(upsampfac)
 
     def plan_options(self, nufft_type: int, n_trans: int) -> dict[str, Any]:
         """Deterministic spreading: finufft's multithreaded type-1 spreading adds the threads'
@@ -203,13 +206,18 @@ class NUFFT(LinearOperator):
         Requested accuracy for the finufft backends.
     dtype : torch.dtype
         ``torch.complex64`` (default) or ``torch.complex128``.
+    upsampfac : float, optional
+        finufft's oversampling of its fine grid (default: its own choice, 2 here); 1.25 makes
+        a transform of a large grid several times faster at a looser accuracy (the Toeplitz
+        kernel uses it). Ignored by the other backends.
 
     Input ``(..., *im_size)`` complex; output ``(..., K)``. Leading dimensions are batched
     (for example coils) in one call.
     """
 
     def __init__(self, im_size: Sequence[int], omega: Tensor, *, backend: str = "auto",
-                 eps: float = 1e-6, dtype: torch.dtype = torch.complex64) -> None:
+                 eps: float = 1e-6, dtype: torch.dtype = torch.complex64,
+                 upsampfac: float | None = None) -> None:
         im_size = tuple(int(n) for n in im_size)
         if omega.ndim != 2 or omega.shape[0] != len(im_size):
             raise InputError(f"NUFFT: omega must have shape ({len(im_size)}, K), got {tuple(omega.shape)}")
@@ -219,7 +227,7 @@ class NUFFT(LinearOperator):
         self.backend = resolve_backend(backend, omega.device)
         self.register_buffer("omega", omega.to(_real_dtype(dtype)), persistent=False)
         if self.backend == "finufft":
-            self._plans: Any = _FinufftPlans(im_size, self.omega, eps, dtype)
+            self._plans: Any = _FinufftPlans(im_size, self.omega, eps, dtype, upsampfac)
         elif self.backend == "cufinufft":  # pragma: no cover - needs a GPU
             self._plans = _CufinufftPlans(im_size, self.omega, eps, dtype)
         else:

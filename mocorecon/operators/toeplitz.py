@@ -42,7 +42,11 @@ def toeplitz_kernel(omega: Tensor, im_size: Sequence[int], weights: Tensor | Non
     grid2 = tuple(2 * n for n in im_size)
     w = torch.ones(omega.shape[1], dtype=dtype, device=omega.device) if weights is None \
         else weights.to(dtype)
-    K = NUFFT(grid2, omega, backend=backend, dtype=dtype).adjoint(w)  # index m + N holds K[m]
+    # complex64: finufft at upsampfac 1.25 and eps 3e-5 (the float32 floor there), 3.6x faster on
+    # the 2x grid than the default, kernel FFT within 5e-5 of an exact one (measured at 128x64x64)
+    fast = dtype == torch.complex64
+    K = NUFFT(grid2, omega, backend=backend, dtype=dtype, eps=3e-5 if fast else 1e-6,
+              upsampfac=1.25 if fast else None).adjoint(w)  # index m + N holds K[m]
     K = torch.fft.ifftshift(K)
     return torch.fft.fftn(K)
 

@@ -214,10 +214,13 @@ def _check_raw(cfg: ReconConfig, raw: RawData, nd: int, grid: tuple[int, ...], u
         bound = memory_bound(cfg.max_memory)
     except ValueError as exc:
         raise ConfigError(f"{cfg.source}: key 'max_memory': {exc}") from None
-    raw_bytes = 2 * int(raw.kspace.nbytes)  # as read, and whitened
+    baseline = process_rss_bytes()  # the process now: libraries and the data as read
+    if bound is not None and cfg.max_memory in (None, "auto"):
+        bound += baseline  # MemAvailable excludes what this process already holds
+    raw_bytes = int(raw.kspace.nbytes)  # the whitened copy
     coils = int(cfg.virtual_coils) if cfg.virtual_coils else raw.n_coils
     chunk, need = plan_coil_chunk(bound, grid, coils, raw.n_readouts * raw.n_samples // n_solves, n_states,
-                                  raw_bytes, process_rss_bytes())
+                                  raw_bytes, baseline)
     if chunk == 0:
         em = "x".join(str(int(v)) for v in raw.encoded_matrix)
         rm = "x".join(str(int(v)) for v in raw.recon_matrix)
