@@ -287,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
 
     res: dict = {"size": N, "coils": C, "iterations": args.iterations, "device": str(dev),
                  "threads": torch.get_num_threads(), "floor_iter_s": floor, "nufft_pair_iter_s": {}}
-    opt = ReconOptions(max_iterations=args.iterations, tolerance=0.0, lam=args.lam,
+    opt = ReconOptions(max_iterations=args.iterations, tolerance=1e-30, image_tolerance=None, lam=args.lam,
                        coil_mode="dominant", backend=backends[0], device=str(dev))
     t = time.perf_counter()
     rec = reconstruct_samples(prob["y"], prob["k"], matrix=(N,) * 3, voxel_size_mm=(prob["dv"],) * 3,
