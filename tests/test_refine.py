@@ -189,3 +189,20 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     assert ref["clock_offset_used_s"] == pytest.approx(used)
     assert side["motion"]["clock_offset_s"] == pytest.approx(used)
     assert np.allclose(np.loadtxt(xr), np.loadtxt(data / "xcal.txt"), atol=1e-9)
+
+
+def test_resume_rewrites_a_missing_refined_calibration(still: Path, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    from mocorecon.io.outputs import up_to_date
+    from mocorecon.pipeline.config import load_config
+
+    out, xr = tmp_path / "o.nii.gz", tmp_path / "x_refined.txt"
+    args = ["--refine", "clock_offset", "--refined-calibration-out", str(xr)]
+    assert main(_recon(still, out, *args)) == 0
+    capsys.readouterr()
+    cfg = load_config(still / "recon.yaml", overrides={"output": str(out), "iterations": 8, "refine": "clock_offset",
+                                                        "refined_calibration_out": str(xr)})
+    assert up_to_date(cfg)[0]
+    xr.unlink()
+    ok, why = up_to_date(cfg)
+    assert not ok and "refined cross-calibration" in why

@@ -398,6 +398,9 @@ def up_to_date(cfg: Any) -> tuple[bool, str]:
                 return False, f"{f} does not match its sidecar"
         except (OSError, ValueError):
             return False, f"{f} or its sidecar is missing"
+    xref = getattr(cfg, "refined_calibration_out", None)
+    if xref is not None and "refinement" in side and not Path(xref).is_file():
+        return False, f"{xref} (the refined cross-calibration) is missing"
     return True, f"{cfg.output} is up to date"
 
 
