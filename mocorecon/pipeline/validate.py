@@ -79,7 +79,7 @@ class Scenario:
 _MOD = {"motion": "moderate", "max_rotation_deg": 6.0, "max_translation_mm": 5.0}
 _MOTION_LIMITS = {"com_mf_mm": 0.75, "com_truth_mm": 2.0, "auto_minus_static": 0.002}
 
-#: The full suite (about 10 minutes on 2 cores).
+#: The full suite (about 4 minutes on 2 cores).
 FULL: tuple[Scenario, ...] = (
     Scenario("moderate", "3D 40^3, 2x readout oversampling, oblique slab, 6 deg / 5 mm intra-scan",
              {"matrix": (40, 40, 40), "fov_mm": (220.0, 220.0, 220.0), **_MOD}, "motion",
