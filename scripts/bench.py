@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from bart_cfl import readcfl, writecfl
 from scipy.spatial.transform import Rotation
 
 from mocorecon import phantom as ph
@@ -127,18 +128,10 @@ def run_bart(prob: dict, maps: torch.Tensor, lam_abs: float, iterations: int) ->
     y = y * torch.exp(1j * aug.phi[inside])  # demodulate exp(-i phi)
     traj = (aug.k_rotated[inside] * dv * N / (2 * math.pi)).T  # BART: grid units
     with tempfile.TemporaryDirectory() as tmp:
-        def cfl(name: str, arr: np.ndarray) -> str:
-            base = os.path.join(tmp, name)
-            arr = np.asarray(arr, dtype=np.complex64)
-            with open(base + ".hdr", "w") as f:
-                f.write("# Dimensions\n" + " ".join(map(str, arr.shape + (1,) * (16 - arr.ndim))) + "\n")
-            arr.ravel(order="F").tofile(base + ".cfl")
-            return base
-
         K = y.shape[1]
-        t_path = cfl("traj", traj.numpy().reshape(3, K, 1))
-        d_path = cfl("data", y.T.numpy().reshape(1, K, 1, -1))
-        s_path = cfl("sens", maps.permute(1, 2, 3, 0).numpy())
+        t_path = writecfl(os.path.join(tmp, "traj"), traj.numpy().reshape(3, K, 1))
+        d_path = writecfl(os.path.join(tmp, "data"), y.T.numpy().reshape(1, K, 1, -1))
+        s_path = writecfl(os.path.join(tmp, "sens"), maps.permute(1, 2, 3, 0).numpy())
         out = os.path.join(tmp, "out")
         cmd = [exe, "pics", "-S", "-l2", "-r", f"{lam_abs:g}", "-i", str(iterations), "-t", t_path,
                d_path, s_path, out]
@@ -147,9 +140,8 @@ def run_bart(prob: dict, maps: torch.Tensor, lam_abs: float, iterations: int) ->
         wall = time.perf_counter() - t
         if proc.returncode != 0:
             return {"bart_error": proc.stderr.strip().splitlines()[-1:] or ["failed"]}
-        dims = [int(v) for v in open(out + ".hdr").read().split("\n")[1].split()]
-        img = np.fromfile(out + ".cfl", dtype=np.complex64).reshape(dims, order="F")
-        img = torch.from_numpy(np.ascontiguousarray(img.reshape(dims[:3], order="F")))
+        img = readcfl(out)
+        img = torch.from_numpy(np.ascontiguousarray(img.reshape(img.shape[:3], order="F")))
     return {"bart_s": wall, "bart_image": img}
 
 

@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from bart_cfl import readcfl, writecfl
 
 
 def _fft_floor(n_coils: int, grid: tuple[int, ...]) -> float:
@@ -50,18 +51,6 @@ def _fft_floor(n_coils: int, grid: tuple[int, ...]) -> float:
         torch.fft.ifftn(torch.fft.fftn(x, dim=dims), dim=dims)
         best = min(best, time.perf_counter() - t)
     return best
-
-
-def _writecfl(base: str, arr: np.ndarray) -> None:
-    arr = np.asarray(arr, dtype=np.complex64)
-    with open(base + ".hdr", "w") as f:
-        f.write("# Dimensions\n" + " ".join(map(str, arr.shape + (1,) * (16 - arr.ndim))) + "\n")
-    arr.ravel(order="F").tofile(base + ".cfl")
-
-
-def _readcfl(base: str) -> np.ndarray:
-    dims = [int(v) for v in Path(base + ".hdr").read_text().split("\n")[1].split()]
-    return np.fromfile(base + ".cfl", dtype=np.complex64).reshape(dims, order="F")
 
 
 def _bart_inputs(config: Path) -> dict:
@@ -103,7 +92,7 @@ def run_bart(config: Path, iterations: int, lam: float) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         ks = np.zeros((nx, ny, nz, raw.n_coils), np.complex64)
         ks[:, raw.e1, raw.e2, :] = y.transpose(2, 0, 1)
-        _writecfl(f"{tmp}/ks", ks)
+        writecfl(f"{tmp}/ks", ks)
         t = time.perf_counter()
         subprocess.run([exe, "ecalib", "-m1", "-r", "24", f"{tmp}/ks", f"{tmp}/sens"], check=True,
                        capture_output=True)
@@ -113,13 +102,13 @@ def run_bart(config: Path, iterations: int, lam: float) -> dict:
         inside = (np.abs(traj) <= grid[:, None] / 2 - 0.5).all(0)
         data = (y.transpose(1, 0, 2).reshape(raw.n_coils, -1) * np.exp(1j * d["phi"].reshape(-1)))[:, inside]
         K = int(inside.sum())
-        _writecfl(f"{tmp}/traj", traj[:, inside].reshape(3, K, 1))
-        _writecfl(f"{tmp}/data", data.T.reshape(1, K, 1, raw.n_coils))
+        writecfl(f"{tmp}/traj", traj[:, inside].reshape(3, K, 1))
+        writecfl(f"{tmp}/data", data.T.reshape(1, K, 1, raw.n_coils))
         t = time.perf_counter()
         subprocess.run([exe, "pics", "-l2", "-r", f"{lam:g}", "-i", str(iterations), "-t", f"{tmp}/traj",
                         f"{tmp}/data", f"{tmp}/sens", f"{tmp}/img"], check=True, capture_output=True)
         out["bart_pics_s"] = time.perf_counter() - t
-        img = _readcfl(f"{tmp}/img").reshape(nx, ny, nz)
+        img = readcfl(f"{tmp}/img").reshape(nx, ny, nz)
     m = d["matrix"]
     lo = [(g - n) // 2 for g, n in zip(img.shape, m)]
     out["image"] = img[lo[0]:lo[0] + m[0], lo[1]:lo[1] + m[1], lo[2]:lo[2] + m[2]]

@@ -24,23 +24,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from bart_cfl import readcfl, writecfl
 
 from mocorecon.coils.calibration import calibration_region, fully_sampled_box
 from mocorecon.coils.espirit import espirit_maps
 from mocorecon.io.ismrmrd import read_ismrmrd
-
-
-def _writecfl(name: Path, array: np.ndarray) -> None:
-    with open(f"{name}.hdr", "w") as h:
-        h.write("# Dimensions\n" + " ".join(str(n) for n in array.shape) + "\n")
-    array.astype(np.complex64).ravel(order="F").tofile(f"{name}.cfl")
-
-
-def _readcfl(name: Path) -> np.ndarray:
-    with open(f"{name}.hdr") as h:
-        h.readline()
-        dims = [int(i) for i in h.readline().split()]
-    return np.fromfile(f"{name}.cfl", dtype=np.complex64, count=int(np.prod(dims))).reshape(dims, order="F")
 
 
 def _kspace_grid(path: Path) -> np.ndarray:
@@ -79,12 +67,12 @@ def _bart(ks: np.ndarray) -> tuple[float, np.ndarray] | None:
         return None
     with tempfile.TemporaryDirectory() as tmp:
         src, dst = Path(tmp) / "ks", Path(tmp) / "sens"
-        _writecfl(src, ks)
+        writecfl(src, ks)
         t0 = time.perf_counter()
         subprocess.run(["bart", "ecalib", "-m1", "-r24", "-k6", "-t0.001", "-c0.8", str(src), str(dst)],
                        check=True, capture_output=True)
         dt = time.perf_counter() - t0
-        maps = _readcfl(dst)
+        maps = readcfl(dst)
     maps = np.moveaxis(maps.reshape(*ks.shape[:3], ks.shape[3]), -1, 0)
     return dt, maps if ks.shape[2] > 1 else maps[..., 0]
 
