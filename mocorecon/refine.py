@@ -251,20 +251,25 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     history: list[float] = []
     identifiable: list[dict[str, Any]] = []
     basis = None
-    x_tr = None
+    times_t = torch.as_tensor(readout_times_s, dtype=f64)
+    log_t = torch.as_tensor(log_times_s, dtype=f64)
+    log_P = torch.as_tensor(np.asarray(log_poses), dtype=f64)
+
+    def problem(maps: Tensor, dv: Tensor) -> _Problem:
+        return _Problem(y, k_nom, times_t, log_t, log_P, X0, float(clock_offset_s), float(reference_time_s), S0,
+                        maps, dv, backend, torch.complex64)
+
+    full = problem(maps_full, dv_full)  # the full grid: clock candidates and the held-out check
+    inside_f = ((k_nom * dv_full).abs() <= math.pi).all(-1) & valid
     stages = [coarse, 1] if coarse > 1 else [1]
     for stage, factor in enumerate(stages):
         N = tuple(max(8, int(n) // factor) for n in maps_full.shape[1:])
         dv = dv_full * torch.tensor([a / b for a, b in zip(maps_full.shape[1:], N)], dtype=f64)
-        maps = maps_full if factor == 1 else upsample_centered(maps_full, N)
-        prob = _Problem(y, k_nom, torch.as_tensor(readout_times_s, dtype=f64),
-                        torch.as_tensor(log_times_s, dtype=f64), torch.as_tensor(np.asarray(log_poses), dtype=f64),
-                        X0, float(clock_offset_s), float(reference_time_s), S0, maps, dv, backend,
-                        torch.complex64)
+        prob = full if factor == 1 else problem(upsample_centered(maps_full, N), dv)
         margin = 0.9 if factor > 1 else 1.0  # room for the rotated positions of the coarse grid
         inside = ((k_nom * dv).abs() <= math.pi * margin).all(-1) & valid
-        m_tr, m_ho = inside[train], inside[hold]
-        x_tr = prob.solve_x(theta, train, m_tr, None if x_tr is None or factor == 1 else None, lam, 15)
+        m_tr = inside[train]
+        x_tr = prob.solve_x(theta, train, m_tr, None, lam, 15)
         if stage == 0:  # identifiable directions, from the curvature at the start
             free = free_all
             H = _curvature(prob, theta, x_tr, train, m_tr, free) if free else np.zeros((0, 0))
@@ -297,9 +302,6 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             v = np.array(vals)
             minima = [i for i in range(len(v)) if v[i] <= v[max(i - 1, 0)] and v[i] <= v[min(i + 1, len(v) - 1)]]
             minima = sorted(minima, key=lambda i: v[i])[:3]
-            full = _Problem(y, k_nom, prob.times, prob.log_t, prob.log_P, X0, float(clock_offset_s),
-                            float(reference_time_s), S0, maps_full, dv_full, backend, torch.complex64)
-            inside_f = ((k_nom * dv_full).abs() <= math.pi).all(-1) & valid
             best = (math.inf, 0.0)
             for i in minima:
                 th = theta.clone()
@@ -351,12 +353,8 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 break
 
     # held-out check on the full grid: x fitted on the training readouts for each theta
-    prob_f = _Problem(y, k_nom, torch.as_tensor(readout_times_s, dtype=f64),
-                      torch.as_tensor(log_times_s, dtype=f64), torch.as_tensor(np.asarray(log_poses), dtype=f64),
-                      X0, float(clock_offset_s), float(reference_time_s), S0, maps_full, dv_full, backend,
-                      torch.complex64)
-    inside = ((k_nom * dv_full).abs() <= math.pi).all(-1) & valid
-    m_tr, m_ho = inside[train], inside[hold]
+    prob_f = full
+    m_tr, m_ho = inside_f[train], inside_f[hold]
     with torch.no_grad():
         x0 = prob_f.solve_x(theta0, train, m_tr, None, lam, 20)
         r0 = prob_f.residual_per_readout(theta0, x0, hold, m_ho)
