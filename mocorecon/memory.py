@@ -27,11 +27,15 @@ import math
 import os
 from collections.abc import Sequence
 
-__all__ = ["OVERHEAD", "available_memory_bytes", "estimate_recon_bytes", "format_bytes", "parse_size",
-           "memory_bound", "plan_coil_chunk", "process_rss_bytes", "espirit_chunk_voxels", "jobs_from_environment"]
+__all__ = [
+    "OVERHEAD", "OVERHEAD_PERCENT", "available_memory_bytes", "estimate_recon_bytes", "format_bytes",
+    "parse_size", "memory_bound", "plan_coil_chunk", "process_rss_bytes", "espirit_chunk_voxels",
+    "jobs_from_environment",
+]
 
 #: Margin over the fitted model (see the module docstring).
-OVERHEAD = 1.15  # applied as * 115 // 100
+OVERHEAD_PERCENT = 115
+OVERHEAD = OVERHEAD_PERCENT / 100
 #: Bytes the solve adds whatever its size: NUFFT and FFT libraries and plans, the heap arenas of
 #: the worker threads (measured: 100 to 250 MB over the baseline on a 64x32x24 grid).
 FIXED = 256 * 2**20
@@ -75,7 +79,7 @@ def estimate_recon_bytes(grid: Sequence[int], n_coils: int, n_samples: int, n_st
     st = max(1, int(n_states))
     k = max(1, min(c, int(coil_chunk)))
     solve = _C64 * (g2 * (62 + 3 * k + 3 * st) // 2 + 10 * c * g) + int(n_samples) * (_C64 * c + 20)
-    return solve * 115 // 100 + int(raw_bytes) + FIXED  # OVERHEAD, in exact integers
+    return solve * OVERHEAD_PERCENT // 100 + int(raw_bytes) + FIXED  # exact integers
 
 
 def espirit_chunk_voxels(n_coils: int, coil_chunk: int) -> int:
@@ -124,18 +128,18 @@ def process_rss_bytes() -> int:
         return 0
 
 
-def memory_bound(setting: str | int | float | None, jobs: int | None = None) -> int | None:
-    """The bound in bytes: an explicit size, or (``auto``/None) 75% of the memory available
-    now divided by the number of parallel jobs (``MOCORECON_JOBS``, set by ``batch --jobs N``).
-    The automatic bound is on what the run may still add: the caller adds what the process
-    already holds (:func:`mocorecon.pipeline.run._check_raw`)."""
+def memory_bound(setting: str | int | float | None, jobs: int | None = None, baseline: int = 0) -> int | None:
+    """The bound in bytes on the whole process: an explicit size, or (``auto``/None) what it
+    holds now (``baseline``, bytes) plus 75% of the memory available now (``MemAvailable``,
+    which excludes the baseline), divided by the number of parallel jobs (``MOCORECON_JOBS``,
+    set by ``batch --jobs N``). None when the available memory is unknown."""
     if setting not in (None, "auto"):
         return parse_size(setting)  # type: ignore[arg-type]
     have = available_memory_bytes()
     if have is None:
         return None
     n = jobs if jobs is not None else jobs_from_environment()
-    return int(0.75 * have / max(1, n))
+    return int(baseline) + int(0.75 * have / max(1, n))
 
 
 def jobs_from_environment() -> int:

@@ -210,13 +210,11 @@ def _check_raw(cfg: ReconConfig, raw: RawData, nd: int, grid: tuple[int, ...], u
                          f"{raw.n_coils} coils): there is no signal to reconstruct")
     n_solves = len(set(raw.slice.tolist())) if nd == 2 else 1
     n_states = cfg.max_states if use_motion and cfg.coil_mode in ("auto", "states") else 1
+    baseline = process_rss_bytes()  # the process now: libraries and the data as read
     try:
-        bound = memory_bound(cfg.max_memory)
+        bound = memory_bound(cfg.max_memory, baseline=baseline)
     except ValueError as exc:
         raise ConfigError(f"{cfg.source}: key 'max_memory': {exc}") from None
-    baseline = process_rss_bytes()  # the process now: libraries and the data as read
-    if bound is not None and cfg.max_memory in (None, "auto"):
-        bound += baseline  # MemAvailable excludes what this process already holds
     raw_bytes = int(raw.kspace.nbytes)  # the whitened copy
     coils = int(cfg.virtual_coils) if cfg.virtual_coils else raw.n_coils
     chunk, need = plan_coil_chunk(bound, grid, coils, raw.n_readouts * raw.n_samples // n_solves, n_states,
