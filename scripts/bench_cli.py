@@ -54,7 +54,8 @@ def _fft_floor(n_coils: int, grid: tuple[int, ...]) -> float:
 
 
 def _bart_inputs(config: Path) -> dict:
-    """Whitened samples, nominal Cartesian k-space and the per-readout logical motion, computed
+    """Whitened samples (R, C, S), the rotated positions ``k_rot`` (R, S, 3; rad/mm, logical frame)
+    and translation phases ``phi`` (R, S; rad, applied as exp(-i phi)) of every sample, computed
     with mocorecon's own readers and frame chain (the motion BART is given)."""
     from mocorecon.geometry import slice_matrix
     from mocorecon.geometry.frames import patient_to_logical_motion
