@@ -8,7 +8,8 @@ one place.
 from __future__ import annotations
 
 __all__ = [
-    "BACKENDS", "CHOICES", "COIL_MAPS_FRAMES", "COIL_MAP_METHODS", "COIL_MODES", "DEVICES", "KSPACE_SIGNS",
+    "BACKENDS", "CHOICES", "COIL_MAPS_FRAMES", "COIL_MAP_METHODS", "COIL_MODES", "DENSITY_COMPENSATIONS", "DEVICES",
+    "KSPACE_SIGNS",
     "OUT_OF_RANGE", "PRECONDITIONERS", "TRACKING_FORMATS", "TRAJECTORY_UNITS",
 ]
 
@@ -31,6 +32,11 @@ OUT_OF_RANGE = ("error", "clamp")
 #: Units of a stored non-Cartesian trajectory (``auto``: normalized when ``max |traj| <= 0.5``).
 TRAJECTORY_UNITS = ("auto", "cycles_per_fov", "normalized")
 
+#: Density compensation of non-Cartesian samples (``auto``: the analytic ramp for radial
+#: trajectories, Pipe-Menon for other non-Cartesian ones, none for Cartesian data;
+#: :mod:`mocorecon.kspace.density`).
+DENSITY_COMPENSATIONS = ("auto", "none", "pipe_menon", "ramp")
+
 #: CG preconditioner (:mod:`mocorecon.operators.preconditioner`).
 PRECONDITIONERS = ("none", "circulant")
 
@@ -46,4 +52,5 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "kspace_sign": KSPACE_SIGNS,
     "trajectory_units": TRAJECTORY_UNITS,
     "preconditioner": PRECONDITIONERS,
+    "density_compensation": DENSITY_COMPENSATIONS,
 }

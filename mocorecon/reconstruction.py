@@ -42,12 +42,13 @@ from .coils.motion_model import COIL_MODES, reference_maps
 from .coils.resample import normalize_maps
 from .errors import ConfigError, InputError
 from .kspace.augmented import augment_kspace, grid_box_mask, to_rad_per_voxel
+from .kspace.density import radial_dimensions, radial_ramp, spoke_spacing
 from .memory import espirit_chunk_voxels
 from .operators.cartesian import CartesianSenseOp, grid_samples
 from .operators.encoding import EncodingOperator
 from .operators.nufft import resolve_backend
 from .operators.preconditioner import circulant_preconditioner
-from .options import PRECONDITIONERS
+from .options import DENSITY_COMPENSATIONS, PRECONDITIONERS
 from .solvers.cg import cg
 
 __all__ = ["ReconOptions", "ReconResult", "reconstruct_samples", "resolve_device"]
@@ -84,8 +85,9 @@ class ReconOptions:
     calibration_size : int
         Width (in recon k-space lines) of the central region used to estimate coil maps.
     density_compensation : str
-        ``auto`` (Pipe-Menon weights for non-Cartesian trajectories, none for Cartesian data,
-        rotated or not), ``none`` or ``pipe_menon``: the weighted least-squares problem
+        ``auto`` (none for Cartesian data, rotated or not; the analytic ramp for radial
+        trajectories; Pipe-Menon weights for other non-Cartesian ones), ``none``,
+        ``pipe_menon`` or ``ramp`` (:mod:`mocorecon.kspace.density`): the weighted least-squares problem
         ``E^H W E x = E^H W y`` converges in a few CG iterations where the plain one needs
         hundreds (the centre of radial k-space is sampled hundreds of times more densely
         than its edge).
@@ -132,8 +134,9 @@ class ReconOptions:
             raise ConfigError(f"max_states must be >= 1, got {self.max_states}")
         if self.calibration_size < 2:
             raise ConfigError(f"calibration_size must be >= 2, got {self.calibration_size}")
-        if self.density_compensation not in ("auto", "none", "pipe_menon"):
-            raise ConfigError(f"density_compensation {self.density_compensation!r}: choose auto, none or pipe_menon")
+        if self.density_compensation not in DENSITY_COMPENSATIONS:
+            raise ConfigError(f"density_compensation {self.density_compensation!r}: choose "
+                              f"{', '.join(DENSITY_COMPENSATIONS)}")
         if self.preconditioner not in PRECONDITIONERS:
             raise ConfigError(f"preconditioner {self.preconditioner!r}: choose one of {', '.join(PRECONDITIONERS)}")
 
@@ -419,10 +422,20 @@ def reconstruct_samples(
     t2 = time.perf_counter()
     weights = None
     nominal_cartesian = _on_grid_fraction(omega_nominal, im_size) >= 0.9
-    if opt.density_compensation == "pipe_menon" or (opt.density_compensation == "auto" and not nominal_cartesian):
+    dcf = opt.density_compensation
+    spoke_dims = radial_dimensions(k_nom[valid.any(1)]) if dcf in ("auto", "ramp") else 0
+    if dcf == "auto":
+        dcf = "none" if nominal_cartesian else "ramp" if spoke_dims else "pipe_menon"
+    if dcf == "ramp" and not spoke_dims:
+        raise InputError("reconstruct: density_compensation ramp needs a radial trajectory (readouts on lines "
+                         "through the k-space centre)")
+    if dcf == "ramp":
+        weights = radial_ramp(aug.k_rotated[inside].T, spoke_dims, spoke_spacing(k_nom, spoke_dims))
+    elif dcf == "pipe_menon":
         weights = pipe_menon_dcf(omega, im_size)
         weights = weights / weights.mean()
-        map_info["density_compensation"] = "pipe_menon"
+    if dcf != "none":
+        map_info["density_compensation"] = dcf if dcf == "pipe_menon" else f"ramp (|k|^{spoke_dims - 1})"
     per_sample = torch.ones(K, dtype=torch.float64, device=dev) if weights is None else weights.to(torch.float64)
     k_per_state = torch.zeros(n_states, dtype=torch.float64, device=dev).index_add_(0, state, per_sample)
     energy = (maps.abs().to(torch.float64) ** 2).sum(1)  # (S, *N)

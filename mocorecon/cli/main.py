@@ -33,6 +33,7 @@ from ..options import (
     COIL_MAP_METHODS,
     COIL_MAPS_FRAMES,
     COIL_MODES,
+    DENSITY_COMPENSATIONS,
     DEVICES,
     KSPACE_SIGNS,
     PRECONDITIONERS,
@@ -166,7 +167,7 @@ _FLAG_KEYS = {
     "coil_maps_frame": "coil_maps_frame", "calibration_size": "calibration_size",
     "image_tolerance": "image_tolerance", "virtual_coils": "virtual_coils", "coil_compression": "coil_compression",
     "refine": "refine", "refined_calibration_out": "refined_calibration_out", "max_memory": "max_memory",
-    "preconditioner": "preconditioner",
+    "preconditioner": "preconditioner", "density_compensation": "density_compensation",
 }
 #: ``recon`` switch (argparse dest) -> (config key, value it sets).
 _SWITCHES = {
@@ -237,6 +238,9 @@ def _recon_parser(sub: Any) -> argparse.ArgumentParser:
     g.add_argument("--backend", choices=BACKENDS, help=f"NUFFT backend {d('backend')}")
     g.add_argument("--preconditioner", choices=PRECONDITIONERS,
                    help=f"CG preconditioner: circulant (T. Chan's, from the Toeplitz kernel) {d('preconditioner')}")
+    g.add_argument("--density-compensation", choices=DENSITY_COMPENSATIONS,
+                   help="weights of non-Cartesian samples: the analytic ramp for radial trajectories, "
+                        f"Pipe-Menon for others (auto) {d('density_compensation')}")
     g.add_argument("--max-memory", metavar="SIZE",
                    help="memory the run may use, e.g. 8G or 500M: coils are processed in chunks to stay under "
                         "it, and a run that would need more is refused before it starts (default: auto, 75%% of "

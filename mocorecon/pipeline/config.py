@@ -74,6 +74,8 @@ class ReconConfig:
         Coil model for moving objects (see :class:`mocorecon.reconstruction.ReconOptions`).
     coil_maps, coil_maps_frame :
         Optional maps (``.npy`` (C, *N) or NIfTI with coils on the 4th axis) and their frame.
+    density_compensation : str
+        Weights of non-Cartesian samples (see :class:`mocorecon.reconstruction.ReconOptions`).
     coil_maps_method : str
         Estimation of maps from the data: ``auto`` (ESPIRiT where a fully sampled
         calibration region exists, else Walsh), ``espirit`` or ``walsh``.
@@ -103,6 +105,7 @@ class ReconConfig:
     tolerance: float = 1e-6
     image_tolerance: float = 0.01
     preconditioner: str = "none"
+    density_compensation: str = "auto"
     lambda_: float = 1e-3
     backend: str = "auto"
     device: str = "cpu"

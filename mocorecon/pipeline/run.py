@@ -583,7 +583,7 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
 
     opt = ReconOptions(lam=cfg.lambda_, max_iterations=cfg.iterations, tolerance=cfg.tolerance,
                        image_tolerance=cfg.image_tolerance or None, coil_chunk=coil_chunk,
-                       preconditioner=cfg.preconditioner,
+                       preconditioner=cfg.preconditioner, density_compensation=cfg.density_compensation,
                        backend=cfg.backend, coil_mode=cfg.coil_mode, max_states=cfg.max_states,
                        calibration_size=cfg.calibration_size, device=cfg.device,
                        coil_maps_method=cfg.coil_maps_method)
