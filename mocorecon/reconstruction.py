@@ -22,7 +22,9 @@ factor, without float32 overflow or underflow.
 
 ``lam`` is relative to the diagonal of ``E^H E``: ``lambda_abs = lam * mean over the support
 of sum_s K_s sum_c |C_sc|^2`` (``K_s`` kept samples of state ``s``), which is ``lam * K`` for
-maps with ``sum_c |C_c|^2 = 1`` and scales with user-supplied maps.
+maps with ``sum_c |C_c|^2 = 1`` and scales with user-supplied maps. ``lam=None`` (config
+``lambda: auto``) picks :data:`LAMBDA_CARTESIAN` for Cartesian samples (rotated or not) and
+:data:`LAMBDA_WEIGHTED` for density-compensated non-Cartesian ones (README, "Choices").
 """
 
 from __future__ import annotations
@@ -51,7 +53,18 @@ from .operators.preconditioner import circulant_preconditioner
 from .options import DENSITY_COMPENSATIONS, PRECONDITIONERS
 from .solvers.cg import cg
 
-__all__ = ["ReconOptions", "ReconResult", "reconstruct_samples", "resolve_device"]
+__all__ = ["LAMBDA_CARTESIAN", "LAMBDA_WEIGHTED", "ReconOptions", "ReconResult", "reconstruct_samples",
+           "resolve_device"]
+
+#: ``lambda: auto`` for Cartesian samples. Measured on the moderate-motion 40^3 and 64^3 scans:
+#: the same or lower NRMSE against the truth than 1e-3, and the image within 1% of its
+#: converged value after 8 instead of 28 CG iterations at 64^3 (motion leaves the rotated
+#: Cartesian samples unevenly spread; the poorly sampled directions converge slowly and carry
+#: mostly noise).
+LAMBDA_CARTESIAN = 1e-2
+#: ``lambda: auto`` for density-compensated non-Cartesian samples. Measured on the 40^3
+#: golden-angle kooshball: corrected vs motion-free 0.051 (0.1: 0.061, 0.01: 0.15).
+LAMBDA_WEIGHTED = 0.2
 
 
 @dataclass
@@ -60,8 +73,9 @@ class ReconOptions:
 
     Attributes
     ----------
-    lam : float
-        Tikhonov weight relative to the diagonal of ``E^H E`` (see module docstring).
+    lam : float or None
+        Tikhonov weight relative to the diagonal of ``E^H E``; None: by trajectory (see the
+        module docstring).
     max_iterations : int
         CG iteration cap (>= 1).
     tolerance : float
@@ -100,7 +114,7 @@ class ReconOptions:
         Complex working precision.
     """
 
-    lam: float = 1e-3
+    lam: float | None = None
     max_iterations: int = 100
     tolerance: float = 1e-6
     image_tolerance: float | None = 0.01
@@ -124,7 +138,7 @@ class ReconOptions:
         if self.coil_maps_method not in COIL_MAP_METHODS:
             raise ConfigError(f"coil_maps_method {self.coil_maps_method!r}: choose one of "
                               f"{', '.join(COIL_MAP_METHODS)}")
-        if not (self.lam >= 0 and math.isfinite(self.lam)):
+        if self.lam is not None and not (self.lam >= 0 and math.isfinite(self.lam)):
             raise ConfigError(f"lambda must be finite and >= 0, got {self.lam}")
         if self.max_iterations < 1:
             raise ConfigError(f"iterations must be >= 1, got {self.max_iterations}")
@@ -441,7 +455,8 @@ def reconstruct_samples(
     energy = (maps.abs().to(torch.float64) ** 2).sum(1)  # (S, *N)
     diag = (k_per_state.reshape(-1, *([1] * nd)) * energy).sum(0)
     on = diag > 0
-    lam_abs = opt.lam * (float(diag[on].mean()) if bool(on.any()) else float(K))
+    lam_rel = opt.lam if opt.lam is not None else LAMBDA_CARTESIAN if weights is None else LAMBDA_WEIGHTED
+    lam_abs = lam_rel * (float(diag[on].mean()) if bool(on.any()) else float(K))
     gridded = grid_samples(y, omega, im_size) if (B is None and n_states == 1) else None
     if gridded is not None:  # motion-free Cartesian fast path: masked FFTs
         ygrid, weight = gridded
@@ -485,6 +500,7 @@ def reconstruct_samples(
         "coil_mode": mode_used,
         "coil_maps": map_info,
         "motion_states": int(n_states),
+        "lambda": lam_rel,
         "lambda_abs": lam_abs,
         "data_scale": scale,
         "device": str(dev),

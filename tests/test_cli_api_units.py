@@ -71,7 +71,8 @@ def test_every_config_key_has_a_recon_flag() -> None:
               "--coil-maps": "c.npy", "--coil-maps-frame": "reference", "--coil-maps-method": "walsh",
               "--calibration-size": "16", "--out": "o.nii", "--motion-plot": "m.png", "--image-tolerance": "0.02",
               "--virtual-coils": "4", "--coil-compression": "0.95", "--refine": "clock_offset",
-              "--refined-calibration-out": "x_refined.txt", "--max-memory": "8G", "--preconditioner": "circulant"}
+              "--refined-calibration-out": "x_refined.txt", "--max-memory": "8G", "--preconditioner": "circulant",
+              "--density-compensation": "ramp"}
     argv = ["recon"] + [x for kv in values.items() for x in kv]
     argv += ["--no-prewhiten", "--no-motion-correction", "--complex", "--clamp"]
     args = cli._get_parser().parse_args(argv)
@@ -339,3 +340,11 @@ def test_reconstruct_samples_takes_numpy_arrays() -> None:
     b = reconstruct_samples(torch.from_numpy(y), torch.from_numpy(k), matrix=(n, n), voxel_size_mm=(10.0, 10.0),
                             coil_maps=torch.from_numpy(maps), options=opt)
     torch.testing.assert_close(a.image, b.image)
+
+
+def test_lambda_auto_or_a_number(capsys: pytest.CaptureFixture[str]) -> None:
+    parse = cli._get_parser().parse_args
+    assert cli._overrides(parse(["recon", "--lambda", "auto"]))["lambda"] == "auto"
+    assert cli._overrides(parse(["recon", "--lambda", "0.05"]))["lambda"] == 0.05
+    rc, _, err = _run(["recon", "--lambda", "strong"], capsys)
+    assert rc == 2 and "--lambda: expected a number or auto, got 'strong'" in err and "Traceback" not in err

@@ -42,7 +42,9 @@ def test_inline_cross_calibration_list(tmp_path: Path) -> None:
     [
         ("kspace: a.h5\niteratons: 3\n", r"c\.yaml: unknown key 'iteratons'"),
         ("kspace: a.h5\niterations: many\n", r"c\.yaml: key 'iterations': expected an integer >= 1"),
-        ("kspace: a.h5\nlambda: -1\n", r"key 'lambda': expected a number >= 0"),
+        ("kspace: a.h5\nlambda: -1\n", r"key 'lambda': expected a number >= 0 or auto"),
+        ("kspace: a.h5\nlambda: strong\n", r"key 'lambda': expected a number >= 0 or auto"),
+        ("kspace: a.h5\ndensity_compensation: voronoi\n", r"key 'density_compensation': expected one of auto, none"),
         ("kspace: a.h5\ntracking_format: fbx\n", r"key 'tracking_format': expected one of auto, csv"),
         ("kspace: a.h5\nmotion_correction: 1\n", r"key 'motion_correction': expected true or false"),
         ("tracking: m.csv\n", r"missing required key 'kspace'"),

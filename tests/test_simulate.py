@@ -240,7 +240,7 @@ def test_configs(sim: SimulationResult) -> None:
     assert cfg == {
         "kspace": "kspace.h5", "tracking": "motion.csv", "tracking_format": "csv",
         "cross_calibration": "xcal.txt", "clock_offset": 12.5, "tick": 0.0025,
-        "output": "recon.nii.gz", "iterations": 15, "lambda": 0.001,
+        "output": "recon.nii.gz", "iterations": 15,
     }
     for key in ("kspace", "tracking", "cross_calibration"):
         assert (sim.config.parent / cfg[key]).is_file()

@@ -176,6 +176,16 @@ _SWITCHES = {
 }
 
 
+def _number_or_auto(text: str) -> float | str:
+    """``--lambda`` values: a number or ``auto``."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or auto, got {text!r}") from None
+
+
 def _config_default(key: str) -> str:
     """``(default: X)`` for a config key, from :class:`~mocorecon.pipeline.config.ReconConfig`."""
     from ..pipeline.config import ReconConfig
@@ -232,8 +242,9 @@ def _recon_parser(sub: Any) -> argparse.ArgumentParser:
     g.add_argument("--image-tolerance", type=float, metavar="F",
                    help=f"stop CG when the image is estimated within this fraction of where more iterations "
                         f"would take it; 0: off {d('image_tolerance')}")
-    g.add_argument("--lambda", dest="lambda_", type=float, metavar="LAMBDA",
-                   help=f"Tikhonov weight, relative to the diagonal of E^H E {d('lambda')}")
+    g.add_argument("--lambda", dest="lambda_", type=_number_or_auto, metavar="LAMBDA",
+                   help="Tikhonov weight, relative to the diagonal of E^H E; auto: 0.01 for Cartesian samples, "
+                        f"0.2 for density-compensated non-Cartesian ones {d('lambda')}")
     g.add_argument("--device", choices=DEVICES, help=f"torch device {d('device')}")
     g.add_argument("--backend", choices=BACKENDS, help=f"NUFFT backend {d('backend')}")
     g.add_argument("--preconditioner", choices=PRECONDITIONERS,

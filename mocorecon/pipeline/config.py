@@ -67,7 +67,8 @@ class ReconConfig:
         ``error`` (default) or ``clamp`` for readouts outside the log's span.
     motion_correction : bool
     iterations, tolerance, lambda_ :
-        CG cap, relative-residual stop, relative Tikhonov weight (YAML key ``lambda``).
+        CG cap, relative-residual stop, relative Tikhonov weight (YAML key ``lambda``; ``auto``:
+        by trajectory, see :mod:`mocorecon.reconstruction`).
     backend, device :
         NUFFT backend and torch device (``auto`` picks CUDA if present).
     coil_mode, max_states :
@@ -106,7 +107,7 @@ class ReconConfig:
     image_tolerance: float = 0.01
     preconditioner: str = "none"
     density_compensation: str = "auto"
-    lambda_: float = 1e-3
+    lambda_: float | str = "auto"
     backend: str = "auto"
     device: str = "cpu"
     coil_mode: str = "auto"
@@ -237,13 +238,15 @@ def _check(key: str, value: Any, where: str, base: Path | None) -> Any:
         if isinstance(value, bool) or not isinstance(value, int) or value < lo:
             raise bad("a non-negative integer" if lo == 0 else f"an integer >= {lo}")
         return value
+    if key == "lambda" and isinstance(value, str) and value.lower() == "auto":
+        return "auto"
     if key in _FLOAT_KEYS:
         if not _is_number(value) or not math.isfinite(value):
-            raise bad("a number")
+            raise bad("a number >= 0 or auto" if key == "lambda" else "a number")
         if key in ("tick", "tolerance") and value <= 0:
             raise bad("a number > 0")
         if key == "lambda" and value < 0:
-            raise bad("a number >= 0")
+            raise bad("a number >= 0 or auto")
         if key == "image_tolerance" and value < 0:
             raise bad("a number >= 0 (0: off)")
         if key == "coil_compression" and not 0 <= value <= 1:

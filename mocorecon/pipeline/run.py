@@ -581,7 +581,8 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
         whiten = compress if whiten is None else (compress @ whiten).astype(np.complex64)
     maps_user = _load_maps(cfg, raw, nd, matrix, whiten)
 
-    opt = ReconOptions(lam=cfg.lambda_, max_iterations=cfg.iterations, tolerance=cfg.tolerance,
+    lam = None if cfg.lambda_ == "auto" else float(cfg.lambda_)
+    opt = ReconOptions(lam=lam, max_iterations=cfg.iterations, tolerance=cfg.tolerance,
                        image_tolerance=cfg.image_tolerance or None, coil_chunk=coil_chunk,
                        preconditioner=cfg.preconditioner, density_compensation=cfg.density_compensation,
                        backend=cfg.backend, coil_mode=cfg.coil_mode, max_states=cfg.max_states,

@@ -110,7 +110,7 @@ FULL: tuple[Scenario, ...] = (
     Scenario("kooshball", "3D golden-angle radial 40^3 (pi/2 N^2 spokes), 6 coils, moderate motion",
              {"trajectory": "radial", "matrix": (40, 40, 40), "fov_mm": (220.0, 220.0, 220.0), "n_coils": 6, **_MOD},
              "motion", {"moco_vs_mf": 0.055, "uncorrected_over_moco": -5.0, "com_mf_mm": 0.75, "com_truth_mm": 2.0,
-                        "auto_minus_static": 0.002}, recon={"lambda": 0.2, "iterations": 15},
+                        "auto_minus_static": 0.002}, recon={"iterations": 15},
              note="target 0.05 not met: corrected 0.051 (uncorrected 6.0x worse); the rest is where the rotated "
                   "spokes leave Nyquist gaps at the edge of k-space (with twice the spokes: 0.023 inside the "
                   "sampled sphere), and the same noise through two operators"),
@@ -137,7 +137,7 @@ QUICK: tuple[Scenario, ...] = (
     Scenario("kooshball", "3D golden-angle radial 16^3, 4 coils, moderate motion",
              {"trajectory": "radial", "matrix": (16, 16, 16), "fov_mm": (220.0, 220.0, 220.0), "n_coils": 4, **_MOD},
              "motion", {"moco_vs_mf": 0.04, "uncorrected_over_moco": -4.0, "com_mf_mm": 0.75, "com_truth_mm": 3.5,
-                        "auto_minus_static": 0.002}, recon={"lambda": 0.2, "iterations": 15},
+                        "auto_minus_static": 0.002}, recon={"iterations": 15},
              note="13.75 mm voxels: the support centroid against the truth is good to a quarter voxel"),
     Scenario("r2_acs", "R=2 along phase with 12 ACS lines, motion-free",
              {"matrix": (32, 32, 20), "fov_mm": (220.0, 220.0, 137.5), "acceleration": 2, "acs_lines": 12,

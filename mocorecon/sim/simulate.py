@@ -1037,14 +1037,13 @@ def simulate(
                motion_patient_analytic=A_analytic, patient_from_device=X,
                logical_from_patient=S0, affine_lps=aff, e1=e1, e2=e2, slice=slc, calibration_only=cal_only)
 
-    # non-Cartesian data: density-compensated CG needs a stronger relative lambda (README)
-    lam = 0.1 if radial else 0.001
-    common: dict[str, Any] = {"tick": float(tick_s), "iterations": 15, "lambda": lam}
+    # lambda: the default (auto: by trajectory)
+    common: dict[str, Any] = {"tick": float(tick_s), "iterations": 15}
     recon_cfg: dict[str, Any] = {
         "kspace": kspace_path.name, "tracking": track_path.name,
         "tracking_format": tracking_format, "cross_calibration": xcal_path.name,
         "clock_offset": float(clock_offset_s), "tick": float(tick_s), "output": "recon.nii.gz",
-        "iterations": 15, "lambda": lam,
+        "iterations": 15,
     }
     if profile == "two_positions":
         recon_cfg["reference_time"] = float(t_ref)
