@@ -47,6 +47,7 @@ from .coils.resample import upsample_centered
 from .geometry.rotations import axis_angle_to_matrix
 from .kspace.augmented import augment_kspace
 from .motion.interpolation import interpolate_poses
+from .motion.states import pose_features
 from .operators.encoding import EncodingOperator
 from .operators.nufft import nufft_forward, resolve_backend
 from .solvers.cg import cg
@@ -117,14 +118,45 @@ class _Problem:
 
     def __init__(self, y: Tensor, k_nom: Tensor, times: Tensor, log_t: Tensor, log_P: Tensor, X0: Tensor,
                  clock0: float, t_ref: float, S0: Tensor, maps: Tensor, dv: Tensor, backend: str,
-                 dtype: torch.dtype) -> None:
+                 dtype: torch.dtype, state_poses: Tensor | None = None) -> None:
         self.y, self.k_nom, self.times = y, k_nom, times  # (C, R, S), (R, S, 3), (R,)
         self.log_t, self.log_P, self.X0 = log_t, log_P, X0
         self.clock0, self.t_ref = clock0, t_ref
         self.S0, self.S0_inv = S0, torch.linalg.inv(S0)
-        self.maps, self.dv = maps, dv  # (C, *N)
+        if maps.ndim == k_nom.shape[-1] + 1:
+            maps = maps[None]
+        self.maps, self.dv = maps, dv  # (n_states, C, *N)
+        # the logical-frame pose of each motion state's maps (n_states, 4, 4): every readout takes
+        # the maps of the state nearest to its motion at the current theta
+        self.state_features = None if state_poses is None else pose_features(state_poses.to(torch.float64), 60.0)
         self.backend, self.dtype = backend, dtype
-        self.im_size = tuple(maps.shape[1:])
+        self.im_size = tuple(maps.shape[2:])
+
+    def states(self, theta: Tensor, rows: Tensor, mask: Tensor) -> Tensor:
+        """Motion state (index into ``maps``) of every sample ``mask`` of ``rows`` at theta."""
+        if self.state_features is None or self.maps.shape[0] == 1:
+            return torch.zeros(int(mask.sum()), dtype=torch.long)
+        with torch.no_grad():
+            f = pose_features(self.motion(theta.detach())[rows], 60.0)
+            st = torch.cdist(f, self.state_features).argmin(1)
+        return st[:, None].expand(-1, mask.shape[1])[mask]
+
+    def predict(self, x: Tensor, om: Tensor, phi: Tensor, st: Tensor) -> Tensor:
+        """``E(theta) x`` (C, K) at the positions and phases of :meth:`positions`, each readout
+        with its motion state's maps (one NUFFT per state)."""
+        if self.maps.shape[0] == 1:
+            pred = nufft_forward(self.maps[0] * x, om, backend=self.backend)
+        else:
+            order = torch.argsort(st, stable=True)
+            counts = torch.bincount(st, minlength=self.maps.shape[0]).tolist()
+            parts, start = [], 0
+            for s, c in enumerate(counts):
+                if c:
+                    parts.append(nufft_forward(self.maps[s] * x, om[:, order[start:start + c]].contiguous(),
+                                               backend=self.backend))
+                start += c
+            pred = torch.cat(parts, dim=1)[:, torch.argsort(order)]
+        return pred * torch.polar(torch.ones_like(phi), -phi).to(pred.dtype)
 
     def motion(self, theta: Tensor) -> Tensor:
         """Logical-frame motion (R, 4, 4) of every readout for theta (scaled units)."""
@@ -147,8 +179,7 @@ class _Problem:
     def residual(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor) -> Tensor:
         """``||E(theta) x - y||^2 / ||y||^2`` over the samples ``mask`` (r, S) of ``rows``."""
         om, phi = self.positions(theta, rows, mask)
-        pred = nufft_forward(self.maps * x, om, backend=self.backend)
-        pred = pred * torch.polar(torch.ones_like(phi), -phi).to(pred.dtype)
+        pred = self.predict(x, om, phi, self.states(theta, rows, mask))
         y = self.y[:, rows][:, mask]
         return ((pred - y).abs() ** 2).sum() / (y.abs() ** 2).sum()
 
@@ -156,8 +187,7 @@ class _Problem:
         """``sum |E(theta) x - y|^2`` of each readout of ``rows`` (r,), over its samples ``mask``,
         in the units of ``y``."""
         om, phi = self.positions(theta, rows, mask)
-        pred = nufft_forward(self.maps * x, om, backend=self.backend)
-        pred = pred * torch.polar(torch.ones_like(phi), -phi).to(pred.dtype)
+        pred = self.predict(x, om, phi, self.states(theta, rows, mask))
         err = ((pred - self.y[:, rows][:, mask]).abs() ** 2).sum(0).to(torch.float64)  # (K,)
         row = torch.arange(len(rows))[:, None].expand(-1, mask.shape[1])[mask]
         return torch.zeros(len(rows), dtype=torch.float64).index_add_(0, row, err)
@@ -166,7 +196,8 @@ class _Problem:
                 iterations: int) -> Tensor:
         with torch.no_grad():
             om, phi = self.positions(theta.detach(), rows, mask)
-            op = EncodingOperator(self.maps, om, phi, backend=self.backend, dtype=self.dtype)
+            st = self.states(theta, rows, mask)
+            op = EncodingOperator(self.maps, om, phi, state=st, backend=self.backend, dtype=self.dtype)
             rhs = op.adjoint(self.y[:, rows][:, mask])
             lam = lam_rel * om.shape[1]
             return cg(lambda v: op.normal(v) + lam * v, rhs, x0=x0, max_iterations=iterations,
@@ -193,8 +224,9 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                        cross_calibration: Any, clock_offset_s: float, reference_time_s: float,
                        logical_from_patient: Any, coil_maps: Any, voxel_size_mm: Any, *,
                        refine: tuple[str, ...] = REFINABLE, sample_mask: Any | None = None,
+                       coil_poses: Any | None = None,
                        rotation_bound_deg: float = 5.0, translation_bound_mm: float = 5.0,
-                       clock_bound_s: float = 0.5, outer_iterations: int = 8, coarse: int = 2,
+                       clock_bound_s: float = 0.5, outer_iterations: int = 6, coarse: int = 2, coarse_iterations: int = 3,
                        holdout_every: int = 10, identifiable_std: float = 0.5, lam: float = 1e-3,
                        clock_search_step_s: float = 0.02, held_out_z: float = 3.0,
                        backend: str = "auto", progress: Any | None = None) -> RefinementResult:
@@ -218,8 +250,11 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         Scanner time of the reference pose.
     logical_from_patient : (4, 4)
         The slab's ``S0``.
-    coil_maps : (C, *N)
-        Maps in the reference frame on the solve grid ``N``.
+    coil_maps : (C, *N) or (n_states, C, *N)
+        Maps in the reference frame on the solve grid ``N`` (one set per motion state).
+    coil_poses : (n_states, 4, 4), optional
+        Logical-frame motion each set of maps was resampled with: every readout uses the maps
+        of the state nearest to its motion at the current theta (needed with several sets).
     voxel_size_mm : (3,)
     refine : tuple of str
         Any of :data:`REFINABLE`.
@@ -239,6 +274,9 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     X0 = torch.as_tensor(np.asarray(cross_calibration, dtype=np.float64))
     S0 = torch.as_tensor(np.asarray(logical_from_patient, dtype=np.float64))
     maps_full = torch.as_tensor(coil_maps).to(torch.complex64)
+    if maps_full.ndim == k_nom.shape[-1] + 1:
+        maps_full = maps_full[None]  # (n_states, C, *N)
+    poses_t = None if coil_poses is None else torch.as_tensor(np.asarray(coil_poses), dtype=f64)
     dv_full = torch.as_tensor(voxel_size_mm, dtype=f64)
     backend = resolve_backend(backend, "cpu")
     free_all = ([0] if "clock_offset" in refine else []) + ([1, 2, 3, 4, 5, 6] if "cross_calibration" in refine else [])
@@ -257,15 +295,17 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
 
     def problem(maps: Tensor, dv: Tensor) -> _Problem:
         return _Problem(y, k_nom, times_t, log_t, log_P, X0, float(clock_offset_s), float(reference_time_s), S0,
-                        maps, dv, backend, torch.complex64)
+                        maps, dv, backend, torch.complex64, poses_t)
 
     full = problem(maps_full, dv_full)  # the full grid: clock candidates and the held-out check
     inside_f = ((k_nom * dv_full).abs() <= math.pi).all(-1) & valid
     stages = [coarse, 1] if coarse > 1 else [1]
     for stage, factor in enumerate(stages):
-        N = tuple(max(8, int(n) // factor) for n in maps_full.shape[1:])
-        dv = dv_full * torch.tensor([a / b for a, b in zip(maps_full.shape[1:], N)], dtype=f64)
-        prob = full if factor == 1 else problem(upsample_centered(maps_full, N), dv)
+        N = tuple(max(8, int(n) // factor) for n in maps_full.shape[2:])
+        dv = dv_full * torch.tensor([a / b for a, b in zip(maps_full.shape[2:], N)], dtype=f64)
+        coarse_maps = upsample_centered(maps_full.reshape(-1, *maps_full.shape[2:]), N).reshape(
+            *maps_full.shape[:2], *N)
+        prob = full if factor == 1 else problem(coarse_maps, dv)
         margin = 0.9 if factor > 1 else 1.0  # room for the rotated positions of the coarse grid
         inside = ((k_nom * dv).abs() <= math.pi * margin).all(-1) & valid
         m_tr = inside[train]
@@ -320,31 +360,47 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         # Gauss-Newton in the identifiable subspace (variable projection: x re-solved at every
         # theta; by the envelope theorem the gradient with x held there is the projected
         # problem's), with a backtracking line search.
-        outer = outer_iterations if stage == 0 else max(2, outer_iterations // 3)
+        outer = coarse_iterations if factor > 1 else outer_iterations
         free_idx = [i for i in range(7) if np.abs(basis[i]).max() > 0]
         Hs = _curvature(prob, theta, x_tr, train, m_tr, free_idx)
         Bs = basis[free_idx]  # (f, k)
         Hz = Bs.T @ Hs @ Bs + 1e-9 * np.eye(Bs.shape[1])
+        g_prev: np.ndarray | None = None
+        s_prev: np.ndarray | None = None
         for it in range(outer):
             th = theta.clone().requires_grad_(True)
             loss = prob.residual(th, x_tr, train, m_tr)
             g, = torch.autograd.grad(loss, th)
             gz = basis.T @ g.detach().numpy()
+            if g_prev is not None and s_prev is not None:
+                # BFGS update: the curvature at fixed x overstates the projected problem's (x
+                # re-solved at every theta absorbs part of each change), so plain Gauss-Newton
+                # steps with it fall short; the secant pairs of the projected gradient correct it.
+                yv = gz - g_prev
+                sy = float(s_prev @ yv)
+                if sy > 1e-12 * float(np.linalg.norm(s_prev) * np.linalg.norm(yv)):
+                    Hsv = Hz @ s_prev
+                    Hz = Hz + np.outer(yv, yv) / sy - np.outer(Hsv, Hsv) / float(s_prev @ Hsv)
             dz = -np.linalg.solve(Hz, gz)
             step_full = torch.as_tensor(basis @ dz)
             f0, accepted_step = float(loss.detach()), None
-            for t in (1.0, 0.5, 0.25, 0.125):
+
+            def trial(t: float) -> tuple[Tensor, Tensor, float]:
                 cand = torch.clamp(theta + t * step_full, -torch.as_tensor(bounds), torch.as_tensor(bounds))
                 x_c = prob.solve_x(cand, train, m_tr, x_tr, lam, 8)
                 with torch.no_grad():
-                    fc = float(prob.residual(cand, x_c, train, m_tr))
-                if fc < f0:
-                    accepted_step = (cand, x_c, fc)
+                    return cand, x_c, float(prob.residual(cand, x_c, train, m_tr))
+
+            for t in (1.0, 0.5, 0.25, 0.125):
+                cand_step = trial(t)
+                if cand_step[2] < f0:
+                    accepted_step = cand_step
                     break
             if accepted_step is None:
                 break
             before = theta
             theta, x_tr, fc = accepted_step
+            g_prev, s_prev = gz, basis.T @ (theta - before).numpy()
             history.append(fc)
             step = (theta - before).abs().numpy()
             if progress is not None:
@@ -365,7 +421,16 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     # Paired test over the held-out readouts: the decrease must stand out of the readout-to-
     # readout scatter of the differences (z > held_out_z), not only be positive; noise fitted on
     # the training readouts lowers the held-out residual by chance about as often as it raises it.
-    d = (r0 - r1).numpy()
+    # Only the held-out readouts whose motion the refinement changes can tell the two apart
+    # (a clock fix changes only the readouts during and near the moves); the others add the
+    # scatter of two fits of x and nothing else, so the test is over the changed ones.
+    with torch.no_grad():
+        rel = prob_f.motion(theta)[hold] @ torch.linalg.inv(prob_f.motion(theta0)[hold])
+        moved = torch.linalg.vector_norm(pose_features(rel, 60.0), dim=1).numpy()  # mm
+    changed_rows = moved >= max(0.2 * float(moved.max(initial=0.0)), 1e-3)
+    # Per readout, the log of the ratio of its residuals: scale-free, so the few readouts at the
+    # k-space centre (most of the energy) do not set the scatter alone.
+    d = (torch.log(r0.clamp_min(1e-300)) - torch.log(r1.clamp_min(1e-300))).numpy()[changed_rows]
     n_ho = max(len(d), 1)
     z = float(d.mean() / max(d.std(ddof=1) / math.sqrt(n_ho), 1e-300)) if len(d) > 1 else 0.0
     changed = bool((theta != theta0).any())
@@ -383,7 +448,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                "translation_mm": th[4:].tolist()},
         identifiable=identifiable,
         residual={"held_out_before": before, "held_out_after": after, "held_out_z": z,
-                  "held_out_readouts": int(len(d)), "training_history": history,
+                  "held_out_readouts": int(len(hold)), "held_out_readouts_tested": int(len(d)), "training_history": history,
                   "reason": (f"accepted: lower held-out residual (z = {z:.1f})" if accepted else
                              "no identifiable direction" if not changed else
                              f"rejected: held-out residual not significantly lower (z = {z:.1f} <= {held_out_z:g})")},

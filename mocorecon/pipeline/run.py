@@ -445,6 +445,7 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
             progress: Callable[..., None] | None) -> tuple[np.ndarray, float, Any, dict[str, Any]]:
     """Refine the clock offset and/or cross-calibration from the first volume (3D), then
     recompute every readout's motion with the result (see :mod:`mocorecon.refine`)."""
+    from ..motion.states import motion_states
     from ..refine import refine_calibration
 
     if not raw.is_3d:
@@ -452,11 +453,22 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
     counters = np.stack([raw.repetition, raw.contrast, raw.phase, raw.set], axis=1)
     rows = np.nonzero((counters == counters[0]).all(axis=1))[0]
     B = patient_to_logical_motion(S0, motion.patient[rows])
+    # The coil model of the refinement's forward model. Measured (README, "Calibration
+    # refinement"): refining X after sudden moves, one set of maps per motion state (the readouts
+    # take the maps of the state nearest to their motion at the current theta) brings the image
+    # from 0.089 to 0.055 against the motion-free one; refining the clock alone of a continuous
+    # nod, the per-state maps bias the clock by 40 ms where one set (the dominant pose) does not.
+    mode = "states" if "cross_calibration" in cfg.refine else "dominant"
     first = reconstruct_samples(torch.from_numpy(np.ascontiguousarray(kspace[rows])), k_all[rows], matrix=grid,
                                 voxel_size_mm=dv, motion=B, sample_mask=acquired[rows], whitening=whiten,
-                                recon_matrix=matrix, options=dataclasses.replace(opt, coil_mode="dominant"))
+                                recon_matrix=matrix, options=dataclasses.replace(opt, coil_mode=mode, max_iterations=1))
+    poses = None
+    if first.coil_maps.shape[0] > 1:
+        poses = motion_states(B, max_states=opt.max_states, tolerance_mm=opt.state_tolerance_mm,
+                              radius_mm=opt.state_radius_mm).motion.numpy()
     res = refine_calibration(kspace[rows], k_all[rows], raw.time_s[rows], log_data.times_s, log_data.poses, X,
-                             cfg.clock_offset, motion.t_ref_s, S0.numpy(), first.coil_maps[0], dv,
+                             cfg.clock_offset, motion.t_ref_s, S0.numpy(), first.coil_maps if poses is not None
+                             else first.coil_maps[0], dv, coil_poses=poses,
                              refine=tuple(cfg.refine), sample_mask=acquired[rows], backend=opt.backend)
     log.info("refinement %s: clock offset %.4f s, cross-calibration delta %s", "accepted" if res.accepted else
              "rejected", res.clock_offset_s, res.delta)
