@@ -13,21 +13,29 @@ alternating CG steps on ``x`` (Toeplitz normal operator) with L-BFGS steps on ``
 (gradients through the rotated trajectory and the phase; the NUFFT's derivative in its
 sample positions is :func:`mocorecon.operators.nufft.nufft_forward`).
 
+- **Coil model**: one set of maps, or one per motion state (``coil_poses``): then every
+  readout takes the maps of the state nearest to its motion at the current theta (the
+  assignment follows the clock and X; the maps themselves are held).
 - **Coarse to fine**: a grid of twice the voxel size (the central k-space) first, then the
   full grid. The residual is not convex in the clock offset (a move lasting 0.1 s makes
   bumps of that width), so the clock is first scanned over its bounds in 20 ms steps on the
-  coarse grid and its three best local minima judged on the full grid; the local (L-BFGS,
-  variable projection: ``x`` re-solved at every ``theta``) refinement of all parameters
-  follows.
+  coarse grid and its three best local minima judged on the full grid; the local (variable
+  projection: ``x`` re-solved at every ``theta``) refinement of all parameters follows: 3
+  steps on the coarse grid (its minimum is biased: measured, it moves X by ~2 deg from the
+  truth), then 6 on the full grid. The steps are Gauss-Newton with the curvature at fixed
+  ``x``, corrected by BFGS updates from the projected gradients (the fixed-``x`` curvature
+  overstates the projected problem's, so plain steps fall short).
 - **Identifiability**: the curvature (Gauss-Newton, by central differences of the gradient)
   is computed at the start; only its directions that the data determine to better than
   ``identifiable_std`` (0.5 deg / 0.5 mm / 5 ms) are refined, the others stay at their start.
   (A translation of ``X`` enters the motion only through ``(I - R) t``; without motion nothing
   is identifiable.) The sidecar reports the directions and their uncertainty.
 - **Safeguards**: every 10th readout is held out; the refined theta is accepted only if it
-  lowers the held-out residual significantly: a paired test over the held-out readouts
-  (mean decrease over its standard error, ``z > held_out_z = 3``). Bounds: +-5 deg and
-  +-5 mm on ``dX``, +-0.5 s on the clock.
+  lowers the held-out residual significantly: a paired test over the held-out readouts whose
+  motion the refinement changes (by at least 20% of the largest change; a clock fix changes
+  only those near the moves), on the log of the ratio of each readout's residuals (mean over
+  its standard error, ``z > held_out_z = 3``). Bounds: +-5 deg and +-5 mm on ``dX``, +-0.5 s
+  on the clock.
 - **Stop**: when theta changes by less than 0.01 deg / 0.01 mm / 0.1 ms, or after
   ``outer_iterations``.
 """
@@ -226,7 +234,8 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                        refine: tuple[str, ...] = REFINABLE, sample_mask: Any | None = None,
                        coil_poses: Any | None = None,
                        rotation_bound_deg: float = 5.0, translation_bound_mm: float = 5.0,
-                       clock_bound_s: float = 0.5, outer_iterations: int = 6, coarse: int = 2, coarse_iterations: int = 3,
+                       clock_bound_s: float = 0.5, outer_iterations: int = 6, coarse: int = 2,
+                       coarse_iterations: int = 3,
                        holdout_every: int = 10, identifiable_std: float = 0.5, lam: float = 1e-3,
                        clock_search_step_s: float = 0.02, held_out_z: float = 3.0,
                        backend: str = "auto", progress: Any | None = None) -> RefinementResult:
@@ -385,16 +394,13 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             step_full = torch.as_tensor(basis @ dz)
             f0, accepted_step = float(loss.detach()), None
 
-            def trial(t: float) -> tuple[Tensor, Tensor, float]:
+            for t in (1.0, 0.5, 0.25, 0.125):
                 cand = torch.clamp(theta + t * step_full, -torch.as_tensor(bounds), torch.as_tensor(bounds))
                 x_c = prob.solve_x(cand, train, m_tr, x_tr, lam, 8)
                 with torch.no_grad():
-                    return cand, x_c, float(prob.residual(cand, x_c, train, m_tr))
-
-            for t in (1.0, 0.5, 0.25, 0.125):
-                cand_step = trial(t)
-                if cand_step[2] < f0:
-                    accepted_step = cand_step
+                    fc = float(prob.residual(cand, x_c, train, m_tr))
+                if fc < f0:
+                    accepted_step = (cand, x_c, fc)
                     break
             if accepted_step is None:
                 break
@@ -448,7 +454,8 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                "translation_mm": th[4:].tolist()},
         identifiable=identifiable,
         residual={"held_out_before": before, "held_out_after": after, "held_out_z": z,
-                  "held_out_readouts": int(len(hold)), "held_out_readouts_tested": int(len(d)), "training_history": history,
+                  "held_out_readouts": int(len(hold)), "held_out_readouts_tested": int(len(d)),
+                  "training_history": history,
                   "reason": (f"accepted: lower held-out residual (z = {z:.1f})" if accepted else
                              "no identifiable direction" if not changed else
                              f"rejected: held-out residual not significantly lower (z = {z:.1f} <= {held_out_z:g})")},
