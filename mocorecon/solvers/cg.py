@@ -48,7 +48,7 @@ class CGResult:
 
 
 #: Slowest tail convergence assumed by the ``image_tolerance`` rule (per iteration).
-_RHO_FLOOR = 0.95
+_RHO_FLOOR = 0.9
 
 
 def _dot(a: Tensor, b: Tensor, dims: tuple[int, ...]) -> Tensor:
@@ -93,8 +93,9 @@ def cg(normal_op: Callable[[Tensor], Tensor], rhs: Tensor, *, x0: Tensor | None 
         at least :data:`_RHO_FLOOR`: CG's tail converges slowly, long after the first fast
         iterations), the remaining change is ``u_k rho / (1 - rho)``; the system stops when
         that is below ``image_tolerance * ||x_k||`` (from the fifth iteration on). Measured
-        against 100-iteration references on five validation scenarios, ``0.01`` stops
-        within 0.44-0.76% of them (README, "Stopping rule").
+        against 100-iteration references on seven validation scenarios (default lambda),
+        ``0.01`` stops within 0.19-0.73% of them (README, "Stopping rule"); a floor of 0.85
+        would leave one of them 1.3% away.
     stall_iterations : int
         A system also stops when the best residual of the last ``stall_iterations``
         iterations is no better than the best before them (checked from iteration
