@@ -437,7 +437,8 @@ def reconstruct_samples(
     weights = None
     nominal_cartesian = _on_grid_fraction(omega_nominal, im_size) >= 0.9
     dcf = opt.density_compensation
-    spoke_dims = radial_dimensions(k_nom[valid.any(1)]) if dcf in ("auto", "ramp") else 0
+    spoke_dims = radial_dimensions(k_nom[valid.any(1)]) if dcf == "ramp" or (dcf == "auto" and not nominal_cartesian) \
+        else 0
     if dcf == "auto":
         dcf = "none" if nominal_cartesian else "ramp" if spoke_dims else "pipe_menon"
     if dcf == "ramp" and not spoke_dims:

@@ -10,10 +10,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from mocorecon.errors import InputError
 from mocorecon.kspace.density import radial_dimensions, radial_ramp, spoke_spacing
+from mocorecon.reconstruction import ReconOptions, reconstruct_samples
 
 
 def _kooshball(n_spokes: int, n: int) -> np.ndarray:
@@ -66,3 +69,14 @@ def test_ramp_is_rotation_invariant() -> None:
     k = torch.from_numpy(_kooshball(300, 12)).reshape(-1, 3).T
     R = torch.from_numpy(Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix())
     torch.testing.assert_close(radial_ramp(R @ k, 3, 0.5), radial_ramp(k, 3, 0.5))
+
+
+def test_ramp_on_a_cartesian_trajectory_is_refused() -> None:
+    n = 8
+    ky, kx = torch.meshgrid(torch.arange(-n // 2, n // 2.0), torch.arange(-n // 2, n // 2.0), indexing="ij")
+    k = torch.stack([kx, ky], -1) * (2 * math.pi / n)  # rad/mm at 1 mm voxels, one readout per ky
+    y = torch.randn(n, 1, n, dtype=torch.complex64)
+    maps = torch.ones(1, n, n, dtype=torch.complex64)
+    with pytest.raises(InputError, match="density_compensation ramp needs a radial trajectory"):
+        reconstruct_samples(y, k, matrix=(n, n), voxel_size_mm=(1.0, 1.0), coil_maps=maps,
+                            options=ReconOptions(density_compensation="ramp"))
