@@ -3,7 +3,7 @@
 defaults:
   tracking_format: csv
   iterations: 20
-  lambda: 1.0e-3
+  lambda: auto
   device: auto
 jobs:
   - name: sub-01

@@ -9,4 +9,4 @@ clock_offset: 12.5
 output: ../demo_data/corrected.nii.gz
 motion_plot: ../demo_data/motion.png
 iterations: 15
-lambda: 1.0e-3
+lambda: auto
