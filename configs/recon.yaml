@@ -17,7 +17,7 @@ motion_plot: ../out/scan_motion.png  # .png
 iterations: 100                    # CG iteration cap (>= 1)
 tolerance: 1e-6                    # CG relative residual (> 0)
 image_tolerance: 0.01              # stop when the image is within 1% of where more iterations go (0: off)
-lambda: auto                       # Tikhonov weight relative to diag(E^H E); auto: 0.01 Cartesian, 0.2 non-Cartesian
+lambda: auto                       # Tikhonov weight relative to diag(E^H E); auto: 1e-3 still, 0.01 moving, 0.2 non-Cartesian
 density_compensation: auto         # non-Cartesian weights: auto (ramp for radial, Pipe-Menon otherwise) | none | pipe_menon | ramp
 backend: auto                      # auto | finufft | cufinufft | torchkbnufft
 device: cpu                        # cpu | cuda | auto

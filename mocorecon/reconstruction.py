@@ -23,7 +23,8 @@ factor, without float32 overflow or underflow.
 ``lam`` is relative to the diagonal of ``E^H E``: ``lambda_abs = lam * mean over the support
 of sum_s K_s sum_c |C_sc|^2`` (``K_s`` kept samples of state ``s``), which is ``lam * K`` for
 maps with ``sum_c |C_c|^2 = 1`` and scales with user-supplied maps. ``lam=None`` (config
-``lambda: auto``) picks :data:`LAMBDA_CARTESIAN` for Cartesian samples (rotated or not) and
+``lambda: auto``) picks :data:`LAMBDA_STILL` for motion-free Cartesian samples,
+:data:`LAMBDA_MOVING` for motion-corrected (rotated) Cartesian ones and
 :data:`LAMBDA_WEIGHTED` for density-compensated non-Cartesian ones (README, "Choices").
 """
 
@@ -53,15 +54,18 @@ from .operators.preconditioner import circulant_preconditioner
 from .options import DENSITY_COMPENSATIONS, PRECONDITIONERS
 from .solvers.cg import cg
 
-__all__ = ["LAMBDA_CARTESIAN", "LAMBDA_WEIGHTED", "ReconOptions", "ReconResult", "reconstruct_samples",
+__all__ = ["LAMBDA_MOVING", "LAMBDA_STILL", "LAMBDA_WEIGHTED", "ReconOptions", "ReconResult", "reconstruct_samples",
            "resolve_device"]
 
-#: ``lambda: auto`` for Cartesian samples. Measured on the moderate-motion 40^3 and 64^3 scans:
-#: the same or lower NRMSE against the truth than 1e-3, and the image within 1% of its
-#: converged value after 8 instead of 28 CG iterations at 64^3 (motion leaves the rotated
-#: Cartesian samples unevenly spread; the poorly sampled directions converge slowly and carry
+#: ``lambda: auto`` for motion-free Cartesian samples (on the grid: a fully sampled scan is
+#: solved exactly, up to the factor ``1 / (1 + lambda)``).
+LAMBDA_STILL = 1e-3
+#: ``lambda: auto`` for motion-corrected Cartesian samples. Measured on the moderate-motion 40^3
+#: and 64^3 scans: the same or lower NRMSE against the truth than 1e-3, and the image within 1%
+#: of its converged value after 8 instead of 28 CG iterations at 64^3 (motion leaves the
+#: rotated samples unevenly spread; the poorly sampled directions converge slowly and carry
 #: mostly noise).
-LAMBDA_CARTESIAN = 1e-2
+LAMBDA_MOVING = 1e-2
 #: ``lambda: auto`` for density-compensated non-Cartesian samples. Measured on the 40^3
 #: golden-angle kooshball: corrected vs motion-free 0.051 (0.1: 0.061, 0.01: 0.15).
 LAMBDA_WEIGHTED = 0.2
@@ -456,7 +460,8 @@ def reconstruct_samples(
     energy = (maps.abs().to(torch.float64) ** 2).sum(1)  # (S, *N)
     diag = (k_per_state.reshape(-1, *([1] * nd)) * energy).sum(0)
     on = diag > 0
-    lam_rel = opt.lam if opt.lam is not None else LAMBDA_CARTESIAN if weights is None else LAMBDA_WEIGHTED
+    lam_rel = opt.lam if opt.lam is not None else LAMBDA_WEIGHTED if weights is not None \
+        else LAMBDA_STILL if B is None else LAMBDA_MOVING
     lam_abs = lam_rel * (float(diag[on].mean()) if bool(on.any()) else float(K))
     gridded = grid_samples(y, omega, im_size) if (B is None and n_states == 1) else None
     if gridded is not None:  # motion-free Cartesian fast path: masked FFTs

@@ -243,8 +243,9 @@ def _recon_parser(sub: Any) -> argparse.ArgumentParser:
                    help=f"stop CG when the image is estimated within this fraction of where more iterations "
                         f"would take it; 0: off {d('image_tolerance')}")
     g.add_argument("--lambda", dest="lambda_", type=_number_or_auto, metavar="LAMBDA",
-                   help="Tikhonov weight, relative to the diagonal of E^H E; auto: 0.01 for Cartesian samples, "
-                        f"0.2 for density-compensated non-Cartesian ones {d('lambda')}")
+                   help="Tikhonov weight, relative to the diagonal of E^H E; auto: 0.001 for motion-free Cartesian "
+                        "samples, 0.01 for motion-corrected ones, 0.2 for density-compensated non-Cartesian ones "
+                        f"{d('lambda')}")
     g.add_argument("--device", choices=DEVICES, help=f"torch device {d('device')}")
     g.add_argument("--backend", choices=BACKENDS, help=f"NUFFT backend {d('backend')}")
     g.add_argument("--preconditioner", choices=PRECONDITIONERS,
