@@ -1,4 +1,4 @@
-"""Analytic radial density compensation (mocorecon.kspace.density).
+"""Analytic radial density compensation (mocorecon.kspace.density) and the automatic lambda.
 
 Truths: the trajectory kind is known by construction; the ramp is judged by shell counts, since
 density-compensated samples must fill every shell of a uniform kooshball in proportion to its
@@ -80,3 +80,28 @@ def test_ramp_on_a_cartesian_trajectory_is_refused() -> None:
     with pytest.raises(InputError, match="density_compensation ramp needs a radial trajectory"):
         reconstruct_samples(y, k, matrix=(n, n), voxel_size_mm=(1.0, 1.0), coil_maps=maps,
                             options=ReconOptions(density_compensation="ramp"))
+
+
+def test_lambda_auto_follows_the_samples() -> None:
+    """lambda: auto is 1e-3 without motion, 0.01 with motion (Cartesian), 0.2 for radial samples;
+    a number overrides it (the sidecar's ``lambda``)."""
+    n = 16
+    ky, kx = torch.meshgrid(torch.arange(-n // 2, n // 2.0), torch.arange(-n // 2, n // 2.0), indexing="ij")
+    k_cart = torch.stack([kx, ky], -1) * (2 * math.pi / n)  # rad/mm at 1 mm voxels
+    ang = torch.arange(2 * n) * 2.39996
+    r = torch.arange(-n, n) / 2.0 * (2 * math.pi / n)
+    k_rad = torch.stack([torch.outer(torch.cos(ang), r), torch.outer(torch.sin(ang), r)], -1)
+    maps = torch.ones(1, n, n, dtype=torch.complex64)
+    opt = ReconOptions(max_iterations=2)
+
+    def lam(k: torch.Tensor, motion: torch.Tensor | None = None, **kw: object) -> float:
+        y = torch.randn(k.shape[0], 1, k.shape[1], dtype=torch.complex64)
+        res = reconstruct_samples(y, k, matrix=(n, n), voxel_size_mm=(1.0, 1.0), coil_maps=maps, motion=motion,
+                                  options=ReconOptions(max_iterations=2, **kw))
+        return res.stats["lambda"]
+
+    still = torch.eye(3, dtype=torch.float64).expand(n, 3, 3)
+    assert lam(k_cart) == 1e-3 and opt.lam is None
+    assert lam(k_cart, still) == 1e-2
+    assert lam(k_rad) == 0.2
+    assert lam(k_cart, still, lam=0.05) == 0.05
