@@ -7,6 +7,7 @@ truth of the same phantom, and the trajectory formula of DESIGN section 3 writte
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -142,11 +143,13 @@ def test_kooshball_motion_correction(tmp_path: Path) -> None:
     raw = read_ismrmrd(str(sim.kspace))
     assert raw.trajectory == "radial" and raw.traj.shape[1:] == (32, 3)
     assert raw.traj.shape[0] == round(math.pi / 2 * 16**2)
-    kw = {"lambda": 0.1, "iterations": 15}
+    kw = {"iterations": 15}  # lambda: auto (0.2 for density-compensated samples)
     out = {}
     for name, cfg in (("mf", sim.static_config), ("un", sim.uncorrected_config), ("mc", sim.config)):
         reconstruct({**_cfg(cfg), **kw, "output": str(tmp_path / f"{name}.nii.gz")}, write=True)
         out[name] = nib.load(str(tmp_path / f"{name}.nii.gz"))
+    solver = json.loads((tmp_path / "mc.json").read_text())["solver"][0]
+    assert solver["lambda"] == 0.2 and solver["density_compensation"] == "ramp (|k|^2)"
     mf, un, mc = (np.abs(np.asarray(out[k].dataobj)) for k in ("mf", "un", "mc"))
     e_mc, e_un = nrmse(mc, mf), nrmse(un, mf)
     assert e_mc < 0.06
