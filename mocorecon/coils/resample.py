@@ -101,10 +101,13 @@ def extend_maps(maps: Tensor, mask: Tensor, voxels: int) -> Tensor:
     neighbour (axis by axis), so maps that are valid only where the object was during
     calibration can be sampled where it is in another motion state. Values are copied, never
     averaged: averaging unit vectors whose common phase varies (near a phase singularity of
-    the reference) would cancel them. Returns the maps on the grown support (zero beyond)."""
+    the reference) would cancel them. The growth runs on a map of source voxels (one index
+    per voxel, not C complex values) and the maps are gathered once at the end. Returns the
+    maps on the grown support (zero beyond)."""
     nd = mask.ndim
-    x = maps * mask.to(maps.real.dtype)
+    N = tuple(mask.shape)
     known = mask.clone()
+    source = torch.arange(math.prod(N), device=mask.device).reshape(N)  # the voxel each one copies
     for _ in range(max(0, int(voxels))):
         if bool(known.all()):
             break
@@ -116,14 +119,13 @@ def extend_maps(maps: Tensor, mask: Tensor, voxels: int) -> Tensor:
                     src[axis], dst[axis] = slice(0, -1), slice(1, None)
                 else:
                     src[axis], dst[axis] = slice(1, None), slice(0, -1)
-                fill = torch.zeros_like(known)
-                fill[tuple(dst)] = known[tuple(src)] & ~known[tuple(dst)]
+                fill = known[tuple(src)] & ~known[tuple(dst)]
                 if not bool(fill.any()):
                     continue
-                shifted = torch.zeros_like(x)
-                shifted[(slice(None), *dst)] = x[(slice(None), *src)]
-                x = torch.where(fill[None], shifted, x)
-                known = known | fill
+                view = source[tuple(dst)]
+                view.copy_(torch.where(fill, source[tuple(src)], view))
+                known[tuple(dst)] |= fill
+    x = (maps * mask.to(maps.real.dtype)).reshape(maps.shape[0], -1)[:, source.reshape(-1)].reshape(maps.shape)
     return normalize_maps(x, known)
 
 

@@ -1,0 +1,43 @@
+"""extend_maps: nearest-neighbour growth of coil maps beyond their support, against a direct
+value-copying implementation written out here."""
+
+from __future__ import annotations
+
+import torch
+
+from mocorecon.coils.resample import extend_maps, normalize_maps
+
+
+def _grow_values(maps: torch.Tensor, mask: torch.Tensor, voxels: int) -> torch.Tensor:
+    """The rule written out on the values: each pass, axis by axis and direction by direction,
+    every unknown voxel next to a known one takes that neighbour's coil vector."""
+    nd = mask.ndim
+    x = maps * mask
+    known = mask.clone()
+    for _ in range(voxels):
+        for axis in range(nd):
+            for step in (1, -1):
+                x_new, k_new = x.clone(), known.clone()
+                for idx in torch.cartesian_prod(*[torch.arange(n) for n in mask.shape]).tolist():
+                    j = list(idx)
+                    j[axis] -= step
+                    if not 0 <= j[axis] < mask.shape[axis]:
+                        continue
+                    if known[tuple(j)] and not known[tuple(idx)]:
+                        x_new[(slice(None), *idx)] = x[(slice(None), *j)]
+                        k_new[tuple(idx)] = True
+                x, known = x_new, k_new
+    return normalize_maps(x, known)
+
+
+def test_growth_matches_the_rule_on_values() -> None:
+    torch.manual_seed(0)
+    N = (7, 6, 5)
+    g = torch.meshgrid(*[torch.arange(n) - n / 2 + 0.5 for n in N], indexing="ij")
+    mask = (g[0] / 2.5) ** 2 + (g[1] / 2) ** 2 + (g[2] / 1.5) ** 2 < 1
+    maps = torch.randn(3, *N, dtype=torch.complex64)
+    for voxels in (0, 1, 2, 5):
+        torch.testing.assert_close(extend_maps(maps, mask, voxels), _grow_values(maps, mask, voxels))
+    grown = extend_maps(maps, mask, 1)
+    assert bool(((grown.abs() > 0).any(0) & ~mask).any())  # it did grow
+    torch.testing.assert_close((grown.abs() ** 2).sum(0)[mask], torch.ones(int(mask.sum())))
