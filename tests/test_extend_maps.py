@@ -1,11 +1,13 @@
 """extend_maps: nearest-neighbour growth of coil maps beyond their support, against a direct
-value-copying implementation written out here."""
+value-copying implementation written out here; resample_unit_maps restricted to a support."""
 
 from __future__ import annotations
 
+import math
+
 import torch
 
-from mocorecon.coils.resample import extend_maps, normalize_maps
+from mocorecon.coils.resample import extend_maps, normalize_maps, resample_unit_maps
 
 
 def _grow_values(maps: torch.Tensor, mask: torch.Tensor, voxels: int) -> torch.Tensor:
@@ -41,3 +43,19 @@ def test_growth_matches_the_rule_on_values() -> None:
     grown = extend_maps(maps, mask, 1)
     assert bool(((grown.abs() > 0).any(0) & ~mask).any())  # it did grow
     torch.testing.assert_close((grown.abs() ** 2).sum(0)[mask], torch.ones(int(mask.sum())))
+
+
+def test_resampling_only_the_kept_support_is_exact() -> None:
+    """resample_unit_maps(where=support) equals the full resampling cut to the support."""
+    torch.manual_seed(1)
+    N = (10, 9, 8)
+    g = torch.meshgrid(*[torch.arange(n) - n / 2 + 0.5 for n in N], indexing="ij")
+    support = (g[0] / 4) ** 2 + (g[1] / 3.5) ** 2 + (g[2] / 3) ** 2 < 1
+    maps = normalize_maps(torch.randn(4, *N, dtype=torch.complex64), torch.ones(N, dtype=torch.bool))
+    c, s = math.cos(0.1), math.sin(0.1)
+    B = torch.tensor([[[c, -s, 0, 0.7], [s, c, 0, -0.4], [0, 0, 1, 0.3], [0, 0, 0, 1]],
+                      [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]], dtype=torch.float64)
+    full = resample_unit_maps(maps, B, (2.0, 2.0, 2.5))
+    kept = resample_unit_maps(maps, B, (2.0, 2.0, 2.5), where=support)
+    torch.testing.assert_close(kept, full * support, rtol=1e-5, atol=1e-6)  # float32 rounding
+    assert bool((kept[:, :, ~support] == 0).all()) and bool((kept[:, :, support].abs() > 0).any())

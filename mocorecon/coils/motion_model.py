@@ -118,7 +118,7 @@ def reference_maps(maps: Tensor, mask: Tensor, *, mode: str, motion: Tensor | No
     else:
         raise ValueError(f"coil_mode {mode!r}: choose one of static, dominant, states")
     ext = extend_maps(maps, mask, _extension_voxels(poses, cal, dv, radius_mm) + support_dilation)
-    out = normalize_maps(resample_unit_maps(ext, poses, dv), support)
+    out = normalize_maps(resample_unit_maps(ext, poses, dv, where=support), support)
     return CoilModel(out, state, mode, info)
 
 

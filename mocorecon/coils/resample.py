@@ -188,7 +188,8 @@ def reference_direction(maps: Tensor) -> Tensor:
     return U[:, -1].to(maps.dtype)
 
 
-def resample_unit_maps(maps: Tensor, motion: Tensor, voxel_size_mm: Any, *, chunk: int | None = None) -> Tensor:
+def resample_unit_maps(maps: Tensor, motion: Tensor, voxel_size_mm: Any, *, chunk: int | None = None,
+                       where: Tensor | None = None) -> Tensor:
     """Resample unit-norm maps (C, *N) with ``C(B u0)``, interpolating phase-aligned.
 
     Normalised maps carry a per-voxel common phase (relative to a virtual body coil) that
@@ -203,6 +204,8 @@ def resample_unit_maps(maps: Tensor, motion: Tensor, voxel_size_mm: Any, *, chun
     maps : Tensor (C, *N), unit norm where nonzero
     motion : Tensor (S, nd+1, nd+1)
     voxel_size_mm : array-like (nd,)
+    where : Tensor of bool (*N), optional
+        Only these voxels are computed (the others are zero): the support the caller keeps.
 
     Returns
     -------
@@ -219,9 +222,11 @@ def resample_unit_maps(maps: Tensor, motion: Tensor, voxel_size_mm: Any, *, chun
     if chunk is None:  # voxels per step: the corner vectors (2^nd, C, V) and their products ~8 MB each
         chunk = max(2048, (1 << 20) // (C << nd))
     coords = _voxel_coordinates(motion, tuple(N), voxel_size_mm, dev).reshape(motion.shape[0], -1, nd)
+    voxels = torch.arange(coords.shape[1], device=dev) if where is None else torch.nonzero(where.reshape(-1))[:, 0]
     for s in range(motion.shape[0]):
-        for v0 in range(0, coords.shape[1], chunk):
-            n = coords[s, v0 : v0 + chunk]  # (V, nd)
+        for v0 in range(0, len(voxels), chunk):
+            sel = voxels[v0 : v0 + chunk]
+            n = coords[s, sel]  # (V, nd)
             base = torch.floor(n)
             frac = (n - base).to(maps.real.dtype)
             base = base.long()
@@ -239,7 +244,7 @@ def resample_unit_maps(maps: Tensor, motion: Tensor, voxel_size_mm: Any, *, chun
             ref = vecs[wts.argmax(0), :, torch.arange(vecs.shape[2], device=dev)].T  # (C, V)
             inner = (vecs * ref.conj()[None]).sum(1)  # (2^nd, V)
             align = torch.where(inner.abs() > 0, inner.conj() / inner.abs().clamp_min(1e-30), torch.ones_like(inner))
-            out[s, :, v0 : v0 + chunk] = (vecs * (wts * align)[:, None, :]).sum(0)
+            out[s, :, sel] = (vecs * (wts * align)[:, None, :]).sum(0)
     out = out.reshape(motion.shape[0], C, *N)
     b = torch.einsum("c,sc...->s...", u.conj(), out)
     phase = torch.where(b.abs() > 0, b / b.abs().clamp_min(1e-30), torch.ones_like(b))
