@@ -12,6 +12,8 @@ camera log with a cross-calibration and a clock offset) with moderate intra-scan
   ``pics -l2 0.001 -i 30`` on the same samples with the motion applied by hand (each sample's
   rotated position as a trajectory, its translation phase demodulated), i.e. BART's solver
   given mocorecon's motion model. Both are timed as subprocesses; the data conversion is not.
+- time to BART's NRMSE: the CLI capped at 1, 2, ... iterations (``--iterations k
+  --image-tolerance 0``) until its NRMSE against the truth is at most BART's, timed the same way.
 - ``floor_iter_s``: C x (FFT + IFFT) on the 2x grid of the solve grid (the encoded FOV: twice
   the matrix along the readout), timed in this process: what one Toeplitz CG iteration cannot
   beat.
@@ -172,6 +174,18 @@ def main(argv: list[str] | None = None) -> int:
         res.update(b)
         res["bart_total_s"] = b["bart_ecalib_s"] + b["bart_pics_s"]
         res["bart_nrmse_vs_truth"] = best
+        # time to BART's quality: the CLI with an iteration cap of 1, 2, ... until its image is as
+        # close to the truth as BART's (each a full CLI run, timed like the default one)
+        for k in range(1, res["cli_iterations"] + 1):
+            out_k = work / f"moco_it{k}.nii.gz"
+            t = time.perf_counter()
+            subprocess.run([*exe, "recon", str(config), "--out", str(out_k), "-q", "--iterations", str(k),
+                            "--image-tolerance", "0"], check=True)
+            dt = time.perf_counter() - t
+            e = nrmse(np.asarray(nib.load(str(out_k)).dataobj), truth)
+            if e <= best:
+                res.update(cli_to_bart_nrmse_s=dt, cli_to_bart_nrmse_iterations=k, cli_to_bart_nrmse=e)
+                break
     f = res["floor_iter_s"]
     print(f"{'quantity':<28}{'seconds':>10}{'ratio':>12}")
     print(f"{'floor_iter_s':<28}{f:>10.3f}{1.0:>12.2f}")
@@ -184,6 +198,10 @@ def main(argv: list[str] | None = None) -> int:
               f"CLI / pics = {res['cli_s'] / res['bart_pics_s']:.2f} (target <= 1)")
         print(f"NRMSE vs truth: mocorecon {res['cli_nrmse_vs_truth']:.4f} ({res['cli_iterations']} CG iterations), "
               f"BART {res['bart_nrmse_vs_truth']:.4f} ({args.bart_iterations} iterations)")
+        if "cli_to_bart_nrmse_s" in res:
+            print(f"time to BART's NRMSE: {res['cli_to_bart_nrmse_s']:.2f} s ({res['cli_to_bart_nrmse_iterations']} "
+                  f"CG iterations, NRMSE {res['cli_to_bart_nrmse']:.4f}) = "
+                  f"{res['cli_to_bart_nrmse_s'] / res['bart_total_s']:.2f} x BART's total")
     else:
         print(f"NRMSE vs truth: mocorecon {res['cli_nrmse_vs_truth']:.4f} ({res['cli_iterations']} CG iterations)")
     print(f"CLI / floor_iter_s = {res['cli_s'] / f:.1f} (128^3 target <= 25)")
