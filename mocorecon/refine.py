@@ -19,12 +19,17 @@ sample positions is :func:`mocorecon.operators.nufft.nufft_forward`).
 - **Coarse to fine**: a grid of twice the voxel size (the central k-space) first, then the
   full grid. The residual is not convex in the clock offset (a move lasting 0.1 s makes
   bumps of that width), so the clock is first scanned over its bounds in 20 ms steps on the
-  coarse grid and its three best local minima judged on the full grid; the local (variable
-  projection: ``x`` re-solved at every ``theta``) refinement of all parameters follows: 3
-  steps on the coarse grid (its minimum is biased: measured, it moves X by ~2 deg from the
-  truth), then 6 on the full grid. The steps are Gauss-Newton with the curvature at fixed
-  ``x``, corrected by BFGS updates from the projected gradients (the fixed-``x`` curvature
-  overstates the projected problem's, so plain steps fall short).
+  coarse grid and its three best local minima judged on the full grid (5 CG iterations from
+  zero each); the local (variable projection: ``x`` re-solved at every ``theta``, warm-started,
+  4 CG iterations per trial) refinement of all parameters follows: 3 steps on the coarse grid
+  (its minimum is biased: measured, it moves X by ~2 deg from the truth), then 4 on the full
+  grid. The steps are Gauss-Newton with the curvature at fixed ``x`` (central differences of
+  the gradient on the coarse grid, forward ones on the full grid), corrected by BFGS updates
+  from the projected gradients (the fixed-``x`` curvature overstates the projected problem's,
+  so plain steps fall short).
+- **Coil compression**: the data and the maps take one SVD coil transform keeping
+  ``coil_energy`` (95%) of the data's energy (6 -> 4 coils on the validation case: 1.4x faster,
+  the same image; 90%, 3 coils, measured to lose the clock).
 - **Identifiability**: the curvature (Gauss-Newton, by central differences of the gradient)
   is computed at the start; only its directions that the data determine to better than
   ``identifiable_std`` (0.5 deg / 0.5 mm / 5 ms) are refined, the others stay at their start.
@@ -66,6 +71,15 @@ __all__ = ["RefinementResult", "refine_calibration", "REFINABLE"]
 REFINABLE = ("clock_offset", "cross_calibration")
 #: theta's scaling: one unit is 10 ms, 1 deg or 1 mm.
 _SCALE = np.array([0.01] + [math.radians(1.0)] * 3 + [1.0] * 3)
+#: NUFFT accuracy of the residual and its gradient (measured at 32^3: the gradient as with 1e-6 to
+#: 3 digits, 10-20% faster).
+_EPS = 1e-4
+#: CG iterations of x at each clock of the coarse grid's scan (warm-started from the same x).
+_SCAN_ITERATIONS = 6
+#: CG iterations of x at a trial theta of the line search (warm-started from the last x).
+_TRIAL_ITERATIONS = 4
+#: CG iterations of each of the held-out check's two fits of x (from zero).
+_HELD_OUT_ITERATIONS = 12
 _NAMES = ("clock_offset_s", "rotation_x_rad", "rotation_y_rad", "rotation_z_rad",
           "translation_x_mm", "translation_y_mm", "translation_z_mm")
 
@@ -153,7 +167,7 @@ class _Problem:
         """``E(theta) x`` (C, K) at the positions and phases of :meth:`positions`, each readout
         with its motion state's maps (one NUFFT per state)."""
         if self.maps.shape[0] == 1:
-            pred = nufft_forward(self.maps[0] * x, om, backend=self.backend)
+            pred = nufft_forward(self.maps[0] * x, om, backend=self.backend, eps=_EPS)
         else:
             order = torch.argsort(st, stable=True)
             counts = torch.bincount(st, minlength=self.maps.shape[0]).tolist()
@@ -161,7 +175,7 @@ class _Problem:
             for s, c in enumerate(counts):
                 if c:
                     parts.append(nufft_forward(self.maps[s] * x, om[:, order[start:start + c]].contiguous(),
-                                               backend=self.backend))
+                                               backend=self.backend, eps=_EPS))
                 start += c
             pred = torch.cat(parts, dim=1)[:, torch.argsort(order)]
         return pred * torch.polar(torch.ones_like(phi), -phi).to(pred.dtype)
@@ -213,18 +227,20 @@ class _Problem:
 
 
 def _curvature(prob: _Problem, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int],
-               h: float = 0.05) -> np.ndarray:
-    """Hessian of the residual in the free parameters, by central differences of the gradient."""
+               h: float = 0.05, central: bool = True) -> np.ndarray:
+    """Hessian of the residual in the free parameters, by central (or forward) differences of the
+    gradient."""
     def grad(th: Tensor) -> np.ndarray:
         th = th.clone().requires_grad_(True)
         g, = torch.autograd.grad(prob.residual(th, x, rows, mask), th)
         return g.detach().numpy()[free]
 
     H = np.zeros((len(free), len(free)))
+    g0 = None if central else grad(theta)
     for j, i in enumerate(free):
         e = torch.zeros_like(theta)
         e[i] = h
-        H[:, j] = (grad(theta + e) - grad(theta - e)) / (2 * h)
+        H[:, j] = (grad(theta + e) - grad(theta - e)) / (2 * h) if g0 is None else (grad(theta + e) - g0) / h
     return 0.5 * (H + H.T)
 
 
@@ -234,10 +250,10 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                        refine: tuple[str, ...] = REFINABLE, sample_mask: Any | None = None,
                        coil_poses: Any | None = None,
                        rotation_bound_deg: float = 5.0, translation_bound_mm: float = 5.0,
-                       clock_bound_s: float = 0.5, outer_iterations: int = 6, coarse: int = 2,
+                       clock_bound_s: float = 0.5, outer_iterations: int = 4, coarse: int = 2,
                        coarse_iterations: int = 3,
                        holdout_every: int = 10, identifiable_std: float = 0.5, lam: float = 1e-3,
-                       clock_search_step_s: float = 0.02, held_out_z: float = 3.0,
+                       clock_search_step_s: float = 0.02, held_out_z: float = 3.0, coil_energy: float = 0.95,
                        backend: str = "auto", progress: Any | None = None) -> RefinementResult:
     """Refine the clock offset and/or the cross-calibration of one 3D volume from its k-space.
 
@@ -267,6 +283,9 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     voxel_size_mm : (3,)
     refine : tuple of str
         Any of :data:`REFINABLE`.
+    coil_energy : float
+        Fraction of the data's energy kept by the SVD coil compression of the refinement (1:
+        none).
 
     Returns
     -------
@@ -285,6 +304,21 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     maps_full = torch.as_tensor(coil_maps).to(torch.complex64)
     if maps_full.ndim == k_nom.shape[-1] + 1:
         maps_full = maps_full[None]  # (n_states, C, *N)
+    if coil_energy < 1.0 and y.shape[0] > 1:
+        # SVD coil compression (exact under motion: one coil transform for data and maps): every
+        # NUFFT, FFT and CG iteration scales with the coils
+        yf = y.reshape(y.shape[0], -1)
+        cov = torch.zeros(y.shape[0], y.shape[0], dtype=torch.complex128)
+        for c0 in range(0, yf.shape[1], 1 << 16):
+            blk = yf[:, c0:c0 + (1 << 16)].to(torch.complex128)
+            cov += blk @ blk.conj().T
+        evals, evecs = torch.linalg.eigh(cov)
+        evals, evecs = evals.flip(0).clamp_min(0), evecs.flip(1)
+        frac = torch.cumsum(evals, 0) / evals.sum().clamp_min(1e-300)
+        n_virtual = min(int((frac < coil_energy).sum()) + 1, y.shape[0])
+        Uh = evecs[:, :n_virtual].conj().T.to(torch.complex64)
+        y = torch.einsum("vc,c...->v...", Uh, y)
+        maps_full = torch.einsum("vc,sc...->sv...", Uh, maps_full)
     poses_t = None if coil_poses is None else torch.as_tensor(np.asarray(coil_poses), dtype=f64)
     dv_full = torch.as_tensor(voxel_size_mm, dtype=f64)
     backend = resolve_backend(backend, "cpu")
@@ -296,6 +330,14 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     theta0 = torch.zeros(7, dtype=f64)
     theta = theta0.clone()
     history: list[float] = []
+    timings: dict[str, float] = {}
+    t_mark = [time.perf_counter()]
+
+    def lap(name: str) -> None:
+        now = time.perf_counter()
+        timings[name] = timings.get(name, 0.0) + now - t_mark[0]
+        t_mark[0] = now
+
     identifiable: list[dict[str, Any]] = []
     basis = None
     times_t = torch.as_tensor(readout_times_s, dtype=f64)
@@ -307,6 +349,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                         maps, dv, backend, torch.complex64, poses_t)
 
     full = problem(maps_full, dv_full)  # the full grid: clock candidates and the held-out check
+    x_full_start: Tensor | None = None  # the full grid's x at the chosen clock candidate
     inside_f = ((k_nom * dv_full).abs() <= math.pi).all(-1) & valid
     stages = [coarse, 1] if coarse > 1 else [1]
     for stage, factor in enumerate(stages):
@@ -318,7 +361,8 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         margin = 0.9 if factor > 1 else 1.0  # room for the rotated positions of the coarse grid
         inside = ((k_nom * dv).abs() <= math.pi * margin).all(-1) & valid
         m_tr = inside[train]
-        x_tr = prob.solve_x(theta, train, m_tr, None, lam, 15)
+        x_tr = prob.solve_x(theta, train, m_tr, x_full_start if factor == 1 else None, lam,
+                            8 if factor == 1 and x_full_start is not None else 15)
         if stage == 0:  # identifiable directions, from the curvature at the start
             free = free_all
             H = _curvature(prob, theta, x_tr, train, m_tr, free) if free else np.zeros((0, 0))
@@ -336,6 +380,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         assert basis is not None
         if basis.shape[1] == 0:
             break
+        lap(f"stage{stage + 1}_setup_s")
         if stage == 0 and "clock_offset" in refine and abs(basis[0]).max() > 0.5:
             # The residual is not convex in the clock (a move lasting 0.1 s makes bumps of that
             # width): scan it on the coarse grid, then judge its best local minima on the full
@@ -345,35 +390,41 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             for c in cs:
                 th = theta.clone()
                 th[0] = float(c)
-                x_s = prob.solve_x(th, train, m_tr, x_tr, lam, 10)  # each from the same start
+                x_s = prob.solve_x(th, train, m_tr, x_tr, lam, _SCAN_ITERATIONS)  # each from the same start
                 with torch.no_grad():
                     vals.append(float(prob.residual(th, x_s, train, m_tr)))
             v = np.array(vals)
             minima = [i for i in range(len(v)) if v[i] <= v[max(i - 1, 0)] and v[i] <= v[min(i + 1, len(v) - 1)]]
             minima = sorted(minima, key=lambda i: v[i])[:3]
-            best = (math.inf, 0.0)
+            # each judged after 5 CG iterations from zero (measured: the same ranking as after 12;
+            # the candidates differ by several times what more iterations change)
+            best: tuple[float, float, Tensor | None] = (math.inf, 0.0, None)
             for i in minima:
                 th = theta.clone()
                 th[0] = float(cs[i])
-                x_f = full.solve_x(th, train, inside_f[train], None, lam, 12)
+                x_f = full.solve_x(th, train, inside_f[train], None, lam, 5)
                 with torch.no_grad():
                     val = float(full.residual(th, x_f, train, inside_f[train]))
                 if val < best[0]:
-                    best = (val, float(cs[i]))
+                    best = (val, float(cs[i]), x_f)
+            x_full_start = best[2]
             theta = theta.clone()
             theta[0] = best[1]
             x_tr = prob.solve_x(theta, train, m_tr, x_tr, lam, 10)
             if progress is not None:
                 progress(f"refine: clock search: best correction {best[1] * _SCALE[0] * 1e3:+.1f} ms "
                          f"(candidates {', '.join(f'{cs[i] * _SCALE[0] * 1e3:+.0f}' for i in minima)} ms)")
+            lap("clock_search_s")
         # Gauss-Newton in the identifiable subspace (variable projection: x re-solved at every
         # theta; by the envelope theorem the gradient with x held there is the projected
         # problem's), with a backtracking line search.
         outer = coarse_iterations if factor > 1 else outer_iterations
         free_idx = [i for i in range(7) if np.abs(basis[i]).max() > 0]
-        Hs = _curvature(prob, theta, x_tr, train, m_tr, free_idx)
+        # the full grid's from forward differences (half the gradients; BFGS corrects it anyway)
+        Hs = _curvature(prob, theta, x_tr, train, m_tr, free_idx, central=factor > 1)
         Bs = basis[free_idx]  # (f, k)
         Hz = Bs.T @ Hs @ Bs + 1e-9 * np.eye(Bs.shape[1])
+        lap(f"stage{stage + 1}_curvature_s")
         g_prev: np.ndarray | None = None
         s_prev: np.ndarray | None = None
         for it in range(outer):
@@ -396,7 +447,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
 
             for t in (1.0, 0.5, 0.25, 0.125):
                 cand = torch.clamp(theta + t * step_full, -torch.as_tensor(bounds), torch.as_tensor(bounds))
-                x_c = prob.solve_x(cand, train, m_tr, x_tr, lam, 8)
+                x_c = prob.solve_x(cand, train, m_tr, x_tr, lam, _TRIAL_ITERATIONS)
                 with torch.no_grad():
                     fc = float(prob.residual(cand, x_c, train, m_tr))
                 if fc < f0:
@@ -410,17 +461,21 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             history.append(fc)
             step = (theta - before).abs().numpy()
             if progress is not None:
-                progress(f"refine: stage {stage + 1}/{len(stages)} step {it + 1}/{outer} residual {fc:.4g}")
+                phys = (theta * torch.as_tensor(_SCALE)).numpy()
+                progress(f"refine: stage {stage + 1}/{len(stages)} step {it + 1}/{outer} residual {fc:.4g}, clock "
+                         f"{phys[0] * 1e3:+.1f} ms, rotation ({', '.join(f'{v:+.2f}' for v in np.degrees(phys[1:4]))})"
+                         f" deg, translation ({', '.join(f'{v:+.2f}' for v in phys[4:])}) mm")
             if step[0] * _SCALE[0] < 1e-4 and (step[1:4] < 0.01).all() and (step[4:] < 0.01).all():
                 break
 
+        lap(f"stage{stage + 1}_steps_s")
     # held-out check on the full grid: x fitted on the training readouts for each theta
     prob_f = full
     m_tr, m_ho = inside_f[train], inside_f[hold]
     with torch.no_grad():
-        x0 = prob_f.solve_x(theta0, train, m_tr, None, lam, 20)
+        x0 = prob_f.solve_x(theta0, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
         r0 = prob_f.residual_per_readout(theta0, x0, hold, m_ho)
-        x1 = prob_f.solve_x(theta, train, m_tr, None, lam, 20)
+        x1 = prob_f.solve_x(theta, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
         r1 = prob_f.residual_per_readout(theta, x1, hold, m_ho)
     norm = float((prob_f.y[:, hold][:, m_ho].abs().to(f64) ** 2).sum())
     before, after = float(r0.sum()) / norm, float(r1.sum()) / norm
@@ -439,6 +494,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     d = (torch.log(r0.clamp_min(1e-300)) - torch.log(r1.clamp_min(1e-300))).numpy()[changed_rows]
     n_ho = max(len(d), 1)
     z = float(d.mean() / max(d.std(ddof=1) / math.sqrt(n_ho), 1e-300)) if len(d) > 1 else 0.0
+    lap("held_out_s")
     changed = bool((theta != theta0).any())
     accepted = changed and after < before * (1 - 1e-3) and z > held_out_z
     th = (theta * torch.as_tensor(_SCALE)).numpy()
@@ -459,6 +515,6 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                   "reason": (f"accepted: lower held-out residual (z = {z:.1f})" if accepted else
                              "no identifiable direction" if not changed else
                              f"rejected: held-out residual not significantly lower (z = {z:.1f} <= {held_out_z:g})")},
-        timings_s={"total_s": time.perf_counter() - t0},
+        timings_s={**timings, "total_s": time.perf_counter() - t0},
     )
     return result
