@@ -71,9 +71,6 @@ __all__ = ["RefinementResult", "refine_calibration", "REFINABLE"]
 REFINABLE = ("clock_offset", "cross_calibration")
 #: theta's scaling: one unit is 10 ms, 1 deg or 1 mm.
 _SCALE = np.array([0.01] + [math.radians(1.0)] * 3 + [1.0] * 3)
-#: NUFFT accuracy of the residual and its gradient (measured at 32^3: the gradient as with 1e-6 to
-#: 3 digits, 10-20% faster).
-_EPS = 1e-4
 #: CG iterations of x at each clock of the coarse grid's scan (warm-started from the same x).
 _SCAN_ITERATIONS = 6
 #: CG iterations of x at a trial theta of the line search (warm-started from the last x).
@@ -167,7 +164,7 @@ class _Problem:
         """``E(theta) x`` (C, K) at the positions and phases of :meth:`positions`, each readout
         with its motion state's maps (one NUFFT per state)."""
         if self.maps.shape[0] == 1:
-            pred = nufft_forward(self.maps[0] * x, om, backend=self.backend, eps=_EPS)
+            pred = nufft_forward(self.maps[0] * x, om, backend=self.backend)
         else:
             order = torch.argsort(st, stable=True)
             counts = torch.bincount(st, minlength=self.maps.shape[0]).tolist()
@@ -175,7 +172,7 @@ class _Problem:
             for s, c in enumerate(counts):
                 if c:
                     parts.append(nufft_forward(self.maps[s] * x, om[:, order[start:start + c]].contiguous(),
-                                               backend=self.backend, eps=_EPS))
+                                               backend=self.backend))
                 start += c
             pred = torch.cat(parts, dim=1)[:, torch.argsort(order)]
         return pred * torch.polar(torch.ones_like(phi), -phi).to(pred.dtype)
