@@ -18,15 +18,16 @@ sample positions is :func:`mocorecon.operators.nufft.nufft_forward`).
   assignment follows the clock and X; the maps themselves are held).
 - **Coarse to fine**: a grid of twice the voxel size (the central k-space) first, then the
   full grid. The residual is not convex in the clock offset (a move lasting 0.1 s makes
-  bumps of that width), so the clock is first scanned over its bounds in 20 ms steps on the
-  coarse grid and its three best local minima judged on the full grid (5 CG iterations from
-  zero each); the local (variable projection: ``x`` re-solved at every ``theta``, warm-started,
-  4 CG iterations per trial) refinement of all parameters follows: 3 steps on the coarse grid
-  (its minimum is biased: measured, it moves X by ~2 deg from the truth), then 4 on the full
-  grid. The steps are Gauss-Newton with the curvature at fixed ``x`` (central differences of
-  the gradient on the coarse grid, forward ones on the full grid), corrected by BFGS updates
-  from the projected gradients (the fixed-``x`` curvature overstates the projected problem's,
-  so plain steps fall short).
+  bumps of that width), so the clock is first scanned over its bounds on the coarse grid (in
+  40 ms steps, then 20 ms ones beside the three best local minima: measured, the same
+  candidates as 20 ms steps throughout, in 2/3 of the time) and its three best local minima
+  judged on the full grid (5 CG iterations from zero each); the local (variable projection:
+  ``x`` re-solved at every ``theta``, warm-started, 4 CG iterations per trial) refinement of
+  all parameters follows: 3 steps on the coarse grid (its minimum is biased: measured, it
+  moves X by ~2 deg from the truth), then 4 on the full grid. The steps are Gauss-Newton with
+  the curvature at fixed ``x`` (central differences of the gradient on the coarse grid,
+  forward ones on the full grid), corrected by BFGS updates from the projected gradients (the
+  fixed-``x`` curvature overstates the projected problem's, so plain steps fall short).
 - **Coil compression**: the data and the maps take one SVD coil transform keeping
   ``coil_energy`` (95%) of the data's energy (6 -> 4 coils on the validation case: 1.4x faster,
   the same image; 90%, 3 coils, measured to lose the clock).
@@ -382,15 +383,25 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             # The residual is not convex in the clock (a move lasting 0.1 s makes bumps of that
             # width): scan it on the coarse grid, then judge its best local minima on the full
             # grid (the coarse grid keeps only the central k-space, where moves show less).
-            cs = np.arange(-bounds[0], bounds[0] + 1e-9, clock_search_step_s / _SCALE[0])
-            vals = []
-            for c in cs:
-                th = theta.clone()
+            def scan(c: float, p: _Problem = prob, th0: Tensor = theta, m: Tensor = m_tr, xs: Tensor = x_tr) -> float:
+                th = th0.clone()
                 th[0] = float(c)
-                x_s = prob.solve_x(th, train, m_tr, x_tr, lam, _SCAN_ITERATIONS)  # each from the same start
+                x_s = p.solve_x(th, train, m, xs, lam, _SCAN_ITERATIONS)  # each from the same start
                 with torch.no_grad():
-                    vals.append(float(prob.residual(th, x_s, train, m_tr)))
-            v = np.array(vals)
+                    return float(p.residual(th, x_s, train, m))
+
+            # every other step first, then the steps beside its three best local minima
+            step_u = clock_search_step_s / _SCALE[0]
+            c2 = np.arange(-bounds[0], bounds[0] + 1e-9, 2 * step_u)
+            v2 = np.array([scan(c) for c in c2])
+            m2 = [i for i in range(len(v2)) if v2[i] <= v2[max(i - 1, 0)] and v2[i] <= v2[min(i + 1, len(v2) - 1)]]
+            found: dict[float, float] = {float(c2[i]): float(v2[i]) for i in range(len(v2))}
+            for i in sorted(m2, key=lambda i: v2[i])[:3]:
+                for c in (c2[i] - step_u, c2[i] + step_u):
+                    if abs(c) <= bounds[0] + 1e-9 and float(c) not in found:
+                        found[float(c)] = scan(c)
+            cs = np.array(sorted(found))
+            v = np.array([found[float(c)] for c in cs])
             minima = [i for i in range(len(v)) if v[i] <= v[max(i - 1, 0)] and v[i] <= v[min(i + 1, len(v) - 1)]]
             minima = sorted(minima, key=lambda i: v[i])[:3]
             # each judged after 5 CG iterations from zero (measured: the same ranking as after 12;
