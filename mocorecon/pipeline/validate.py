@@ -134,9 +134,9 @@ FULL: tuple[Scenario, ...] = (
              {"refined_over_target": 1.0, "clock_error_ms": 10.0, "rejected": 0.0, "rotation_error_deg": 2.0,
               "time_ratio": 15.0},
              note="rotation of X: target 0.5 deg not met (measured 1.0 deg: the training and held-out residuals "
-                  "are flat to 1e-4 relative along some rotations of X); time: target 5x not met (measured 7-12x, "
-                  "the plain recon timing 2.6-4.2 s on the shared machine); the image and clock limits are the "
-                  "issue's targets"),
+                  "are flat to 1e-4 relative along some rotations of X); time: target 5x not met (measured 7.9x; "
+                  "7-11x as the plain recon's time moves between 2.6 and 4.3 s on the shared machine); the image "
+                  "and clock limits are the issue's targets"),
 )
 
 #: The quick suite (under 3 minutes; smaller grids, fewer scenarios). Its thresholds were set
