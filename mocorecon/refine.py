@@ -57,6 +57,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .coils.compression import svd_compression
 from .coils.resample import upsample_centered
 from .geometry.rotations import axis_angle_to_matrix
 from .kspace.augmented import augment_kspace
@@ -305,16 +306,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     if coil_energy < 1.0 and y.shape[0] > 1:
         # SVD coil compression (exact under motion: one coil transform for data and maps): every
         # NUFFT, FFT and CG iteration scales with the coils
-        yf = y.reshape(y.shape[0], -1)
-        cov = torch.zeros(y.shape[0], y.shape[0], dtype=torch.complex128)
-        for c0 in range(0, yf.shape[1], 1 << 16):
-            blk = yf[:, c0:c0 + (1 << 16)].to(torch.complex128)
-            cov += blk @ blk.conj().T
-        evals, evecs = torch.linalg.eigh(cov)
-        evals, evecs = evals.flip(0).clamp_min(0), evecs.flip(1)
-        frac = torch.cumsum(evals, 0) / evals.sum().clamp_min(1e-300)
-        n_virtual = min(int((frac < coil_energy).sum()) + 1, y.shape[0])
-        Uh = evecs[:, :n_virtual].conj().T.to(torch.complex64)
+        Uh, _, _ = svd_compression(y, coil_dim=0, energy=coil_energy)  # (V, C)
         y = torch.einsum("vc,c...->v...", Uh, y)
         maps_full = torch.einsum("vc,sc...->sv...", Uh, maps_full)
     poses_t = None if coil_poses is None else torch.as_tensor(np.asarray(coil_poses), dtype=f64)

@@ -5,6 +5,7 @@
 - :mod:`.calibration`: the calibration region, method choice and calibration pose.
 - :mod:`.resample`: masks, normalisation, smooth extension, resampling into the reference pose.
 - :mod:`.motion_model`: maps per motion state in the reference frame (``coil_mode``).
+- :mod:`.compression`: SVD coil compression (virtual coils).
 """
 
 from ..motion.states import MotionStates, dominant_state, motion_states
@@ -17,6 +18,7 @@ from .calibration import (
     fully_sampled_box,
     lowres_coil_images,
 )
+from .compression import svd_compression
 from .espirit import EspiritResult, espirit_maps
 from .motion_model import COIL_MODES, CoilModel, reference_maps
 from .resample import (
@@ -35,5 +37,5 @@ __all__ = [
     "box_average", "calibration_pose", "calibration_region", "dilate", "dominant_state", "espirit_maps",
     "estimate_coil_maps", "extend_maps", "fully_sampled_box", "lowres_coil_images", "motion_states",
     "normalize_maps", "object_mask", "reference_maps", "resample_mask", "resample_maps",
-    "upsample_centered", "walsh_maps",
+    "svd_compression", "upsample_centered", "walsh_maps",
 ]

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..coils.compression import svd_compression
 from ..errors import ConfigError, InputError
 from ..geometry.frames import (
     PATIENT_POSITION_DEVICE,
@@ -287,34 +288,18 @@ def _prewhiten(raw: RawData) -> tuple[np.ndarray, np.ndarray | None, float]:
 
 
 def _compress_coils(kspace: np.ndarray, cfg: ReconConfig) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
-    """SVD coil compression (Buehrer 2007, Huang 2008) of (whitened) k-space (R, C, S).
-
-    The coil covariance of all samples, ``sum y y^H``, is eigen-decomposed (float64); the
-    ``virtual_coils`` strongest eigenvectors, or the fewest that keep ``coil_compression`` of
-    the energy, form ``U`` (C, V) and the data become ``U^H y``. It is one linear map over
-    coils for every sample, so it is exact under motion; calibration data and maps take the
-    same map. Returns the compressed k-space, ``U^H`` (None when off) and the sidecar entry."""
+    """SVD coil compression (:func:`mocorecon.coils.compression.svd_compression`) of (whitened)
+    k-space (R, C, S) to ``virtual_coils``, or to the fewest that keep ``coil_compression`` of
+    the energy. Returns the compressed k-space, ``U^H`` (None when off) and the sidecar entry."""
     C = kspace.shape[1]
     want_n, want_e = int(cfg.virtual_coils or 0), float(cfg.coil_compression or 0.0)
     if (want_n <= 0 and want_e <= 0) or C <= 1:
         return kspace, None, {}
     y = torch.from_numpy(kspace)
-    cov = torch.zeros(C, C, dtype=torch.complex128)
-    for r0 in range(0, y.shape[0], 256):  # chunked: bounded memory
-        blk = y[r0:r0 + 256].to(torch.complex128).permute(1, 0, 2).reshape(C, -1)
-        cov += blk @ blk.conj().T
-    evals, evecs = torch.linalg.eigh(cov)
-    evals, evecs = evals.flip(0).clamp_min(0), evecs.flip(1)
-    frac = torch.cumsum(evals, 0) / evals.sum().clamp_min(1e-300)
-    if want_n > 0:
-        n = min(want_n, C)
-    else:
-        n = int(torch.searchsorted(frac, torch.tensor([min(want_e, 1.0)], dtype=frac.dtype)).item()) + 1
-        n = min(max(n, 1), C)
-    Uh = evecs[:, :n].conj().T.to(torch.complex64)  # (V, C)
+    Uh, n, kept = svd_compression(y, coil_dim=1, virtual_coils=want_n, energy=want_e)  # (V, C)
     out = torch.einsum("vc,rcs->rvs", Uh, y).numpy()
     return out, Uh.numpy(), {"coil_compression": {"physical_coils": C, "virtual_coils": n,
-                                                  "energy_retained": float(frac[n - 1])}}
+                                                  "energy_retained": kept}}
 
 
 def _load_maps(cfg: ReconConfig, raw: RawData, nd: int, matrix: tuple[int, ...],
