@@ -171,7 +171,8 @@ class ReconResult:
         Maps used, per motion state (reference pose).
     stats : dict
         ``iterations``, ``residuals``, ``dropped_samples``, ``kept_samples``, ``backend``,
-        ``coil_mode``, ``coil_maps``, ``motion_states``, ``lambda_abs``, ``data_scale``,
+        ``coil_mode``, ``coil_maps``, ``motion_states``, ``lambda`` (relative, as resolved
+        from ``auto``), ``lambda_abs``, ``data_scale``,
         ``timings_s`` (per stage).
     """
 

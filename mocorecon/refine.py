@@ -345,9 +345,8 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     for stage, factor in enumerate(stages):
         N = tuple(max(8, int(n) // factor) for n in maps_full.shape[2:])
         dv = dv_full * torch.tensor([a / b for a, b in zip(maps_full.shape[2:], N)], dtype=f64)
-        coarse_maps = upsample_centered(maps_full.reshape(-1, *maps_full.shape[2:]), N).reshape(
-            *maps_full.shape[:2], *N)
-        prob = full if factor == 1 else problem(coarse_maps, dv)
+        prob = full if factor == 1 else problem(upsample_centered(
+            maps_full.reshape(-1, *maps_full.shape[2:]), N).reshape(*maps_full.shape[:2], *N), dv)
         margin = 0.9 if factor > 1 else 1.0  # room for the rotated positions of the coarse grid
         inside = ((k_nom * dv).abs() <= math.pi * margin).all(-1) & valid
         m_tr = inside[train]
