@@ -169,6 +169,8 @@ class ReconResult:
         Reconstruction on the grid (logical frame, fftshift convention), in the data's units.
     coil_maps : Tensor (S, C, *N)
         Maps used, per motion state (reference pose).
+    state_motion : Tensor (S, nd+1, nd+1) or None
+        Logical-frame motion ``B`` each state's maps were resampled with (None: not resampled).
     stats : dict
         ``iterations``, ``residuals``, ``dropped_samples``, ``kept_samples``, ``backend``,
         ``coil_mode``, ``coil_maps``, ``motion_states``, ``lambda`` (relative, as resolved
@@ -179,6 +181,7 @@ class ReconResult:
     image: Tensor
     coil_maps: Tensor
     stats: dict[str, Any] = field(default_factory=dict)
+    state_motion: Tensor | None = None
 
 
 def resolve_device(device: str) -> torch.device:
@@ -422,13 +425,13 @@ def reconstruct_samples(
         mode = _auto_coil_mode(B, opt)
     if B is None or frame == "reference":
         maps = maps_scanner[None]
-        state_index = None
+        state_index, state_motion = None, None
         mode_used = "no-motion" if B is None else "as-given"
     else:
         model = reference_maps(maps_scanner, support, mode=mode, motion=B, calibration_pose=cal_pose,
                                voxel_size_mm=dv, max_states=opt.max_states, tolerance_mm=opt.state_tolerance_mm,
                                radius_mm=opt.state_radius_mm, physical=not normalize)
-        maps, state_index, mode_used = model.maps, model.state, model.mode
+        maps, state_index, mode_used, state_motion = model.maps, model.state, model.mode, model.poses
         map_info.update(model.info)
     if W is not None and coil_maps is None:  # estimated maps see the data's coil mixing
         maps = torch.einsum("ij,sj...->si...", W, maps)
@@ -513,4 +516,4 @@ def reconstruct_samples(
         "device": str(dev),
         "timings_s": timings,
     }
-    return ReconResult(image=image, coil_maps=maps, stats=stats)
+    return ReconResult(image=image, coil_maps=maps, stats=stats, state_motion=state_motion)

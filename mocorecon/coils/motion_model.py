@@ -49,13 +49,17 @@ class CoilModel:
     mode : str
         The model used (``static``, ``dominant``, ``states``).
     info : dict
-        State poses, counts and spread (for the sidecar).
+        State counts and spread (for the sidecar).
+    poses : Tensor (S, nd+1, nd+1) or None
+        Logical-frame motion ``B`` each state's maps were resampled with (None: the maps as
+        estimated, static).
     """
 
     maps: Tensor
     state: Tensor | None
     mode: str
     info: dict[str, Any] = field(default_factory=dict)
+    poses: Tensor | None = None
 
 
 def _displacement_mm(B: Tensor, ref: Tensor, radius_mm: float) -> Tensor:
@@ -119,7 +123,7 @@ def reference_maps(maps: Tensor, mask: Tensor, *, mode: str, motion: Tensor | No
         raise ValueError(f"coil_mode {mode!r}: choose one of static, dominant, states")
     ext = extend_maps(maps, mask, _extension_voxels(poses, cal, dv, radius_mm) + support_dilation)
     out = normalize_maps(resample_unit_maps(ext, poses, dv, where=support), support)
-    return CoilModel(out, state, mode, info)
+    return CoilModel(out, state, mode, info, poses)
 
 
 def _physical_maps(maps: Tensor, *, mode: str, motion: Tensor | None, dv: Tensor, max_states: int,
@@ -130,10 +134,10 @@ def _physical_maps(maps: Tensor, *, mode: str, motion: Tensor | None, dv: Tensor
     B = motion.to(maps.device, torch.float64)
     if mode == "dominant":
         r, Bd = dominant_state(B, radius_mm=radius_mm)
-        return CoilModel(resample_maps(maps, Bd[None], dv), None, "dominant", {"dominant_readout": r})
+        return CoilModel(resample_maps(maps, Bd[None], dv), None, "dominant", {"dominant_readout": r}, Bd[None])
     st = motion_states(B, max_states=max_states, tolerance_mm=tolerance_mm, radius_mm=radius_mm)
     return CoilModel(resample_maps(maps, st.motion, dv), st.index, "states",
-                     {"state_counts": st.counts.tolist(), "state_spread_mm": st.spread_mm})
+                     {"state_counts": st.counts.tolist(), "state_spread_mm": st.spread_mm}, st.motion)
 
 
 def _extension_voxels(poses: Tensor, cal: Tensor, dv: Tensor, radius_mm: float) -> int:

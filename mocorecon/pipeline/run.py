@@ -430,7 +430,6 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
             progress: Callable[..., None] | None) -> tuple[np.ndarray, float, Any, dict[str, Any]]:
     """Refine the clock offset and/or cross-calibration from the first volume (3D), then
     recompute every readout's motion with the result (see :mod:`mocorecon.refine`)."""
-    from ..motion.states import motion_states
     from ..refine import refine_calibration
 
     if not raw.is_3d:
@@ -447,10 +446,7 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
     first = reconstruct_samples(torch.from_numpy(np.ascontiguousarray(kspace[rows])), k_all[rows], matrix=grid,
                                 voxel_size_mm=dv, motion=B, sample_mask=acquired[rows], whitening=whiten,
                                 recon_matrix=matrix, options=dataclasses.replace(opt, coil_mode=mode, max_iterations=1))
-    poses = None
-    if first.coil_maps.shape[0] > 1:
-        poses = motion_states(B, max_states=opt.max_states, tolerance_mm=opt.state_tolerance_mm,
-                              radius_mm=opt.state_radius_mm).motion.numpy()
+    poses = first.state_motion.cpu().numpy() if first.coil_maps.shape[0] > 1 else None
     res = refine_calibration(kspace[rows], k_all[rows], raw.time_s[rows], log_data.times_s, log_data.poses, X,
                              cfg.clock_offset, motion.t_ref_s, S0.numpy(), first.coil_maps if poses is not None
                              else first.coil_maps[0], dv, coil_poses=poses,
