@@ -89,7 +89,7 @@ REFINE_ERROR = {"rotation_deg": 3.0, "axis": (0.4, 0.5, 0.77), "translation_mm":
 _MOD = {"motion": "moderate", "max_rotation_deg": 6.0, "max_translation_mm": 5.0}
 _MOTION_LIMITS = {"com_mf_mm": 0.75, "com_truth_mm": 2.0, "auto_minus_static": 0.002}
 
-#: The full suite (about 5 minutes on 2 cores).
+#: The full suite (about 3 minutes on 2 cores).
 FULL: tuple[Scenario, ...] = (
     Scenario("moderate", "3D 40^3, 2x readout oversampling, oblique slab, 6 deg / 5 mm intra-scan",
              {"matrix": (40, 40, 40), "fov_mm": (220.0, 220.0, 220.0), **_MOD}, "motion",
