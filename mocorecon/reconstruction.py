@@ -45,7 +45,7 @@ from .coils.motion_model import COIL_MODES, reference_maps
 from .coils.resample import normalize_maps
 from .errors import ConfigError, InputError
 from .kspace.augmented import augment_kspace, grid_box_mask, to_rad_per_voxel
-from .kspace.density import radial_dimensions, radial_ramp, spoke_spacing
+from .kspace.density import radial_dimensions, radial_ramp, spoke_direction_weights, spoke_spacing
 from .memory import espirit_chunk_voxels
 from .operators.cartesian import CartesianSenseOp, grid_samples
 from .operators.encoding import EncodingOperator
@@ -453,12 +453,18 @@ def reconstruct_samples(
         raise InputError("reconstruct: density_compensation ramp needs a radial trajectory (readouts on lines "
                          "through the k-space centre)")
     if dcf == "ramp":
-        weights = radial_ramp(aug.k_rotated[inside].T, spoke_dims, spoke_spacing(k_nom, spoke_dims))
+        partitions = None
+        if spoke_dims < nd:  # stack-of-stars: each partition's spokes fill their own circle
+            partitions = torch.unique(torch.round(k_nom[:, 0, spoke_dims:] * 1e6), dim=0, return_inverse=True)[1]
+        share = spoke_direction_weights(aug.k_rotated, valid, spoke_dims, partitions)[inside]
+        weights = radial_ramp(aug.k_rotated[inside].T, spoke_dims, spoke_spacing(k_nom, spoke_dims)) * share
+        weights = weights / weights.mean()
     elif dcf == "pipe_menon":
         weights = pipe_menon_dcf(omega, im_size)
         weights = weights / weights.mean()
     if dcf != "none":
-        map_info["density_compensation"] = dcf if dcf == "pipe_menon" else f"ramp (|k|^{spoke_dims - 1})"
+        map_info["density_compensation"] = dcf if dcf == "pipe_menon" else \
+            f"ramp (|k|^{spoke_dims - 1} x the spokes' {'solid ' if spoke_dims == 3 else ''}angle shares)"
     per_sample = torch.ones(K, dtype=torch.float64, device=dev) if weights is None else weights.to(torch.float64)
     k_per_state = torch.zeros(n_states, dtype=torch.float64, device=dev).index_add_(0, state, per_sample)
     energy = (maps.abs().to(torch.float64) ** 2).sum(1)  # (S, *N)

@@ -2,7 +2,8 @@
 
 Truths: the trajectory kind is known by construction; the ramp is judged by shell counts, since
 density-compensated samples must fill every shell of a uniform kooshball in proportion to its
-volume; rotation invariance uses scipy rotations.
+volume; the spokes' direction shares by Monte Carlo solid angles (nearest direction of random
+unit vectors) and by hand-computed arcs in 2D; rotation invariance uses scipy rotations.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from mocorecon.errors import InputError
-from mocorecon.kspace.density import radial_dimensions, radial_ramp, spoke_spacing
+from mocorecon.kspace.density import radial_dimensions, radial_ramp, spoke_direction_weights, spoke_spacing
 from mocorecon.reconstruction import ReconOptions, reconstruct_samples
 
 
@@ -69,6 +70,68 @@ def test_ramp_is_rotation_invariant() -> None:
     k = torch.from_numpy(_kooshball(300, 12)).reshape(-1, 3).T
     R = torch.from_numpy(Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix())
     torch.testing.assert_close(radial_ramp(R @ k, 3, 0.5), radial_ramp(k, 3, 0.5))
+
+
+def _spokes_along(u: np.ndarray, n: int = 8, full: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """Spokes (R, 2n or n, d) along unit vectors ``u`` (R, d), and an all-true mask."""
+    r = np.arange(-n, n) / 2.0 if full else np.arange(n) / 2.0
+    k = torch.from_numpy(u[:, None, :] * r[None, :, None])
+    return k, torch.ones(k.shape[:2], dtype=torch.bool)
+
+
+def test_direction_shares_are_the_solid_angles_of_the_directions() -> None:
+    rng = np.random.default_rng(3)
+    u = rng.normal(size=(60, 3)) * np.array([1.0, 0.6, 0.3])  # bunched towards +-x: unequal cells
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    k, valid = _spokes_along(u)
+    w = spoke_direction_weights(k, valid, 3).numpy()
+    pts = np.concatenate([u, -u])  # a full spoke stands for both of its directions
+    probe = rng.normal(size=(400_000, 3))
+    owner = (probe @ pts.T).argmax(1)  # the nearest direction on the sphere: its Voronoi cell
+    solid = np.bincount(owner, minlength=len(pts)) / len(probe) * len(pts)  # relative to the mean cell
+    sigma = np.sqrt(solid * len(pts) / len(probe))  # binomial counting error of each estimate
+    assert (np.abs(w[:, 9] - solid[:60]) < 5 * sigma[:60]).all()  # sample 9 lies on +u
+    assert (np.abs(w[:, 0] - solid[60:]) < 5 * sigma[60:]).all()  # sample 0 on -u
+    assert np.ptp(solid) > 2.0  # the directions are far from uniform
+    assert np.allclose(w[:, 8], 0.5 * (w[:, 0] + w[:, 9]))  # the centre sample takes the mean
+
+
+def test_direction_shares_in_2d_are_the_arcs_by_hand() -> None:
+    ang = np.array([0.0, 0.2, 1.0])
+    k, valid = _spokes_along(np.stack([np.cos(ang), np.sin(ang)], -1))
+    w = spoke_direction_weights(k, valid, 2).numpy()[:, -1]  # the +u half of each spoke
+    pi = math.pi  # directions 0, 0.2, 1.0, pi, pi + 0.2, pi + 1.0; a cell is half of both gaps
+    arcs = np.array([(pi - 1.0) + 0.2, 0.2 + 0.8, 0.8 + (pi - 1.0)]) / 2
+    np.testing.assert_allclose(w, arcs / (2 * pi / 6), rtol=1e-9)
+
+
+def test_direction_shares_of_repeats_rotations_and_centre_out_spokes() -> None:
+    i = np.arange(400)  # full spokes on a Fibonacci hemisphere: +-u cover the sphere evenly
+    z = (i + 0.5) / 400
+    az = i * math.pi * (3 - math.sqrt(5))
+    u = np.stack([np.sqrt(1 - z**2) * np.cos(az), np.sqrt(1 - z**2) * np.sin(az), z], -1)
+    koosh, valid = _spokes_along(u)
+    w = spoke_direction_weights(koosh, valid, 3)
+    assert float(w.std()) < 0.05 and abs(float(w.mean()) - 1) < 1e-9
+    R = torch.from_numpy(Rotation.from_rotvec([0.4, -0.1, 0.7]).as_matrix())
+    torch.testing.assert_close(spoke_direction_weights(koosh @ R.T, valid, 3), w)
+    twice = torch.cat([koosh, koosh[:1]])  # spoke 0 acquired twice: the copies share its cell
+    w2 = spoke_direction_weights(twice, torch.ones(twice.shape[:2], dtype=torch.bool), 3)
+    cell = 4 * math.pi / 800  # mean cell of 400 full spokes; the repeat adds no direction
+    torch.testing.assert_close(w2[0] * 4 * math.pi / 802, w[0] * cell / 2)
+    torch.testing.assert_close(w2[400], w2[0])
+    torch.testing.assert_close(w2[1:400] * 4 * math.pi / 802, w[1:] * cell)
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(300, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    out, ok = _spokes_along(u, full=False)  # centre-out: each spoke stands for +u only
+    ok[:5, 4:] = False  # readouts cut short keep their direction
+    w3 = spoke_direction_weights(out, ok, 3).numpy()
+    pts = u
+    probe = rng.normal(size=(200_000, 3))
+    solid = np.bincount((probe @ pts.T).argmax(1), minlength=300) / len(probe) * 300
+    assert (np.abs(w3[:, 3] - solid) < 5 * np.sqrt(solid * 300 / len(probe))).all()
+    assert (w3[:5, 4:] == 1).all()
 
 
 def test_ramp_on_a_cartesian_trajectory_is_refused() -> None:

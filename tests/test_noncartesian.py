@@ -149,7 +149,7 @@ def test_kooshball_motion_correction(tmp_path: Path) -> None:
         reconstruct({**_cfg(cfg), **kw, "output": str(tmp_path / f"{name}.nii.gz")}, write=True)
         out[name] = nib.load(str(tmp_path / f"{name}.nii.gz"))
     solver = json.loads((tmp_path / "mc.json").read_text())["solver"][0]
-    assert solver["lambda"] == 0.2 and solver["density_compensation"] == "ramp (|k|^2)"
+    assert solver["lambda"] == 0.2 and solver["density_compensation"] == "ramp (|k|^2 x the spokes' solid angle shares)"
     mf, un, mc = (np.abs(np.asarray(out[k].dataobj)) for k in ("mf", "un", "mc"))
     e_mc, e_un = nrmse(mc, mf), nrmse(un, mf)
     assert e_mc < 0.06

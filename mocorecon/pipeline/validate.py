@@ -119,11 +119,8 @@ FULL: tuple[Scenario, ...] = (
              "noise", {"whitened_minus_unwhitened": 0.0}),
     Scenario("kooshball", "3D golden-angle radial 40^3 (pi/2 N^2 spokes), 6 coils, moderate motion",
              {"trajectory": "radial", "matrix": (40, 40, 40), "fov_mm": (220.0, 220.0, 220.0), "n_coils": 6, **_MOD},
-             "motion", {"moco_vs_mf": 0.055, "uncorrected_over_moco": -5.0, "com_mf_mm": 0.75, "com_truth_mm": 2.0,
-                        "auto_minus_static": 0.002}, recon={"iterations": 15},
-             note="target 0.05 not met: corrected 0.051 (uncorrected 6.0x worse); the rest is where the rotated "
-                  "spokes leave Nyquist gaps at the edge of k-space (with twice the spokes: 0.023 inside the "
-                  "sampled sphere), and the same noise through two operators"),
+             "motion", {"moco_vs_mf": 0.05, "uncorrected_over_moco": -5.0, "com_mf_mm": 0.75, "com_truth_mm": 2.0,
+                        "auto_minus_static": 0.002}, recon={"iterations": 15}),
     Scenario("r2_acs", "R=2 along phase with 16 ACS lines, moderate motion",
              {"matrix": (48, 48, 32), "fov_mm": (220.0, 220.0, 146.0), "acceleration": 2, "acs_lines": 16,
               **_MOD}, "accel", {"vs_truth": 0.15, "moco_vs_mf": 0.08, "com_mf_mm": 0.75}),
