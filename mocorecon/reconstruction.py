@@ -41,7 +41,7 @@ import torch
 from torch import Tensor
 
 from .coils.calibration import COIL_MAP_METHODS, _on_grid_fraction, calibration_pose, estimate_coil_maps, pipe_menon_dcf
-from .coils.motion_model import COIL_MODES, reference_maps
+from .coils.motion_model import COIL_MODES, fewest_states, reference_maps
 from .coils.resample import normalize_maps
 from .errors import ConfigError, InputError
 from .kspace.augmented import augment_kspace, grid_box_mask, to_rad_per_voxel
@@ -98,6 +98,9 @@ class ReconOptions:
         ``espirit`` or ``walsh``.
     max_states, state_tolerance_mm, state_radius_mm :
         Motion-state binning (see :func:`mocorecon.motion.states.motion_states`).
+    state_map_tolerance : float
+        ``coil_mode: auto`` keeps one state when every state's maps are within this relative
+        RMS mismatch of the largest state's (:func:`mocorecon.coils.motion_model.fewest_states`).
     toeplitz : bool
         Use the Toeplitz normal operator (else a NUFFT pair per iteration).
     calibration_size : int
@@ -127,6 +130,7 @@ class ReconOptions:
     coil_maps_method: str = "auto"
     max_states: int = 4
     state_tolerance_mm: float = 2.0
+    state_map_tolerance: float = 0.09
     state_radius_mm: float = 60.0
     toeplitz: bool = True
     calibration_size: int = 24
@@ -209,14 +213,15 @@ def _data_scale(y: Tensor) -> float:
 
 def _auto_coil_mode(B: Tensor, opt: ReconOptions) -> str:
     """The coil model ``auto`` uses: ``states``, with as few states as keep every readout
-    within ``state_tolerance_mm`` of its state's pose (one state, at no extra cost, when the
-    motion is small; at most ``max_states``).
+    within ``state_tolerance_mm`` of its state's pose (at most ``max_states``), then one state
+    when every state's maps are within ``state_map_tolerance`` (relative RMS) of the largest
+    state's (:func:`~mocorecon.coils.motion_model.fewest_states`).
 
-    Measured on the validation suite (``mocorecon validate``, README "Coil model"), the
-    per-state model is never worse than one set of maps resampled with the dominant pose, and
-    better for 2D stacks (0.0235 vs 0.0285 vs motion-free) and undersampled data; both are
-    never worse than ``static``. Each extra state costs one Toeplitz kernel and its FFTs per
-    CG iteration; ``coil_mode: dominant`` is the fast alternative.
+    Measured (README "Coil model"): with a map mismatch up to 0.08 (3D Cartesian moderate
+    motion, 40^3 to 64^3, R=2 included) one state costs at most 0.8% NRMSE and halves the
+    time or better; at 0.106 (a 2D stack, 0.0228 vs 0.0283 against motion-free) and 0.143 (3D,
+    three sudden moves up to 12 deg, 0.0509 vs 0.0535) the states are needed. Each extra state
+    costs one Toeplitz kernel and its FFTs per CG iteration.
     """
     return "states"
 
@@ -431,6 +436,8 @@ def reconstruct_samples(
         model = reference_maps(maps_scanner, support, mode=mode, motion=B, calibration_pose=cal_pose,
                                voxel_size_mm=dv, max_states=opt.max_states, tolerance_mm=opt.state_tolerance_mm,
                                radius_mm=opt.state_radius_mm, physical=not normalize)
+        if model.mode == "states":  # auto: one state when the maps barely differ; states: recorded only
+            model = fewest_states(model, opt.state_map_tolerance if opt.coil_mode == "auto" else -1.0)
         maps, state_index, mode_used, state_motion = model.maps, model.state, model.mode, model.poses
         map_info.update(model.info)
     if W is not None and coil_maps is None:  # estimated maps see the data's coil mixing

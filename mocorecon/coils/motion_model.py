@@ -33,7 +33,7 @@ from ..motion.states import dominant_state, motion_states, pose_features
 from ..options import COIL_MODES
 from .resample import dilate, extend_maps, normalize_maps, resample_maps, resample_mask, resample_unit_maps
 
-__all__ = ["COIL_MODES", "CoilModel", "reference_maps"]
+__all__ = ["COIL_MODES", "CoilModel", "fewest_states", "map_mismatch", "reference_maps"]
 
 
 
@@ -144,3 +144,31 @@ def _extension_voxels(poses: Tensor, cal: Tensor, dv: Tensor, radius_mm: float) 
     """Voxels the maps must be extended by to cover the object in every pose."""
     d = float(_displacement_mm(poses, cal, radius_mm).max()) if poses.numel() else 0.0
     return int(math.ceil(d / float(dv.min()))) + 1
+
+
+def map_mismatch(model: CoilModel) -> float:
+    """Relative RMS difference between every state's maps and the largest state's, weighted by
+    the readouts of each state: ``sqrt(sum_s n_s ||C_s - C_L||^2 / (N ||C_L||^2))``, ``L`` the
+    state with most readouts, ``N`` all readouts. 0 for one state."""
+    if model.maps.shape[0] < 2 or model.state is None:
+        return 0.0
+    n = torch.bincount(model.state, minlength=model.maps.shape[0]).to(torch.float64)
+    big = int(n.argmax())
+    ref = model.maps[big]
+    dims = tuple(range(1, model.maps.ndim))
+    diff = ((model.maps - ref).abs() ** 2).sum(dim=dims).to(torch.float64)
+    return float(torch.sqrt((n * diff).sum() / (n.sum() * (ref.abs() ** 2).sum().to(torch.float64))))
+
+
+def fewest_states(model: CoilModel, tolerance: float) -> CoilModel:
+    """One state (the largest one's maps and pose) when :func:`map_mismatch` is at most
+    ``tolerance``, else ``model``: one Toeplitz kernel and one FFT pair per coil per CG
+    iteration instead of one per state. The sidecar gets the mismatch either way."""
+    eps = map_mismatch(model)
+    info = {**model.info, "map_mismatch": round(eps, 4)}
+    if model.maps.shape[0] < 2 or model.state is None or eps > tolerance:
+        return CoilModel(model.maps, model.state, model.mode, info, model.poses)
+    big = int(torch.bincount(model.state, minlength=model.maps.shape[0]).argmax())
+    info["one_state"] = f"maps of all {model.maps.shape[0]} states within {tolerance:g} of the largest state's"
+    poses = None if model.poses is None else model.poses[big : big + 1]
+    return CoilModel(model.maps[big : big + 1], None, "dominant", info, poses)

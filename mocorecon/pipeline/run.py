@@ -721,7 +721,12 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
                     "density_compensation": r["coil_maps"].get("density_compensation", "none")}
                    for r in per_recon],
         "backend": per_recon[0]["backend"], "coil_mode": per_recon[0]["coil_mode"],
-        "motion_states": max(r["motion_states"] for r in per_recon), "device": per_recon[0]["device"],
+        "motion_states": max(r["motion_states"] for r in per_recon),
+        # the largest relative RMS mismatch between motion states' maps (coil_mode auto keeps one
+        # state below state_map_tolerance); null without motion states
+        "coil_map_mismatch": max((r["coil_maps"]["map_mismatch"] for r in per_recon
+                                  if "map_mismatch" in r["coil_maps"]), default=None),
+        "device": per_recon[0]["device"],
         "timings_s": [r["timings_s"] for r in per_recon],
         "wall_time_s": wall,
         "warnings": notes,
