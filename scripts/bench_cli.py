@@ -154,6 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     res: dict = {"size": N, "coils": C, "threads": torch.get_num_threads(), "cli_s": time.perf_counter() - t}
     side = json.loads(out.with_suffix("").with_suffix(".json").read_text())
     res["cli_iterations"] = int(side["solver"][0]["iterations"])
+    res["cli_motion_states"] = int(side["motion_states"])
+    res["cli_engine_s"] = {k: float(v) for k, v in side["timings_s"][0].items()}
     res["cli_nrmse_vs_truth"] = nrmse(np.asarray(nib.load(str(out)).dataobj), truth)
     grid = (2 * N, N, N)
     res["floor_iter_s"] = _fft_floor(C, grid)
@@ -204,6 +206,12 @@ def main(argv: list[str] | None = None) -> int:
                   f"{res['cli_to_bart_nrmse_s'] / res['bart_total_s']:.2f} x BART's total")
     else:
         print(f"NRMSE vs truth: mocorecon {res['cli_nrmse_vs_truth']:.4f} ({res['cli_iterations']} CG iterations)")
+    eng = res["cli_engine_s"]
+    per_state = eng["cg_s"] / max(res["cli_iterations"], 1) / res["cli_motion_states"]
+    res["cg_iter_per_state_over_floor"] = per_state / f
+    print(f"engine: coil maps {eng['coil_maps_s']:.2f} s, kernels and rhs {eng['operator_and_rhs_s']:.2f} s, "
+          f"CG {eng['cg_s']:.2f} s ({res['cli_motion_states']} motion state(s): "
+          f"{res['cg_iter_per_state_over_floor']:.2f} x floor per iteration per state, target <= 1.2)")
     print(f"CLI / floor_iter_s = {res['cli_s'] / f:.1f} (128^3 target <= 25)")
     if args.json:
         args.json.write_text(json.dumps(res, indent=2))

@@ -14,6 +14,7 @@ import torch
 from safety_helpers import one_line_error
 
 from mocorecon.cli.main import main
+from mocorecon.io.detect import read_raw
 from mocorecon.operators.nufft import nufft_forward
 from mocorecon.sim.simulate import simulate
 
@@ -206,3 +207,36 @@ def test_resume_rewrites_a_missing_refined_calibration(still: Path, tmp_path: Pa
     xr.unlink()
     ok, why = up_to_date(cfg)
     assert not ok and "refined cross-calibration" in why
+
+
+
+def test_refinement_of_an_r2_scan_with_acs_lines_moves_their_motion_too(tmp_path: Path,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """R=2 with calibration-only ACS lines: the refinement runs, and the ACS lines' motion (which
+    informs the coil maps) is recomputed with the calibration the recon uses, the same as the
+    imaging readouts'. Checked through the motion the recon reports for them."""
+    import mocorecon.pipeline.run as run_mod
+
+    sim = simulate(tmp_path / "d", matrix=(24, 24, 12), n_coils=4, seed=2, motion="nod", acceleration=2, acs_lines=12)
+    seen: list[tuple[int, float]] = []
+    real = run_mod.readout_motion
+
+    def spy(times, *args, **kw):  # record the readouts and clock offset of every motion computation
+        seen.append((len(times), float(kw["clock_offset_s"])))
+        return real(times, *args, **kw)
+
+    run_mod.readout_motion = spy
+    try:
+        rc = main(_recon(tmp_path / "d", tmp_path / "o.nii.gz", "--clock-offset", "12.44", "--refine",
+                         "clock_offset"))
+    finally:
+        run_mod.readout_motion = real
+    capsys.readouterr()
+    assert rc == 0
+    used = json.loads((tmp_path / "o.json").read_text())["refinement"]["clock_offset_used_s"]
+    raw = read_raw(sim.kspace)
+    n_img, n_acs = len(raw.time_s), len(raw.calib_time_s)
+    assert 0 < n_acs < n_img
+    # imaging readouts and ACS lines with the given clock, then both again with the clock used
+    assert [n for n, _ in seen] == [n_img, n_acs, n_img, n_acs]
+    assert [c for _, c in seen] == [pytest.approx(12.44)] * 2 + [pytest.approx(used)] * 2

@@ -607,6 +607,10 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
         assert log_data is not None and X is not None
         X, clock_used, motion, refinement = _refine(cfg, raw, kspace, whiten, log_data, X, motion, grid, dv, matrix,
                                                     S0[None], k_all, acquired, opt, progress)
+        if motion_cal is not None:  # the calibration readouts' motion, with the refined calibration
+            motion_cal = readout_motion(raw.calib_time_s, log_data.times_s, log_data.poses, X,
+                                        clock_offset_s=clock_used, reference_time_s=motion.t_ref_s,
+                                        out_of_range="clamp", source=str(cfg.tracking))
     images: dict[tuple[Any, ...], Tensor] = {}
     per_recon: list[dict[str, Any]] = []
     through: dict[str, float] = {"max_through_plane_rotation_deg": 0.0, "max_through_plane_translation_mm": 0.0}
