@@ -20,7 +20,8 @@ sample positions is :func:`mocorecon.operators.nufft.nufft_forward`).
   full grid. The residual is not convex in the clock offset (a move lasting 0.1 s makes
   bumps of that width), so the clock is first scanned over its bounds on the coarse grid (in
   40 ms steps, then 20 ms ones beside the three best local minima: measured, the same
-  candidates as 20 ms steps throughout, in 2/3 of the time) and its three best local minima
+  candidates as 20 ms steps throughout, in 2/3 of the time) and its three best local minima,
+  plus up to 5 points of a plateau the coarse grid cannot resolve (:func:`clock_candidates`),
   judged on the full grid (5 CG iterations from zero each); the local (variable projection:
   ``x`` re-solved at every ``theta``, warm-started, 4 CG iterations per trial) refinement of
   all parameters follows: 3 steps on the coarse grid (its minimum is biased: measured, it
@@ -38,8 +39,8 @@ sample positions is :func:`mocorecon.operators.nufft.nufft_forward`).
   is identifiable.) The sidecar reports the directions and their uncertainty.
 - **Safeguards**: every 10th readout is held out; the refined theta is accepted only if it
   lowers the held-out residual significantly: a paired test over the held-out readouts whose
-  motion the refinement changes (by at least 20% of the largest change; a clock fix changes
-  only those near the moves), on the log of the ratio of each readout's residuals (mean over
+  motion the refinement changes (by at least a tenth of a voxel; a clock fix changes only
+  those near the moves), on the log of the ratio of each readout's residuals (mean over
   its standard error, ``z > held_out_z = 3``). Bounds: +-5 deg and +-5 mm on ``dX``, +-0.5 s
   on the clock.
 - **Stop**: when theta changes by less than 0.01 deg / 0.01 mm / 0.1 ms, or after
@@ -67,12 +68,17 @@ from .operators.encoding import EncodingOperator
 from .operators.nufft import nufft_forward, resolve_backend
 from .solvers.cg import cg
 
-__all__ = ["RefinementResult", "refine_calibration", "REFINABLE"]
+__all__ = ["RefinementResult", "clock_candidates", "refine_calibration", "REFINABLE"]
 
 #: What can be refined.
 REFINABLE = ("clock_offset", "cross_calibration")
 #: theta's scaling: one unit is 10 ms, 1 deg or 1 mm.
 _SCALE = np.array([0.01] + [math.radians(1.0)] * 3 + [1.0] * 3)
+#: The held-out test is over the readouts whose motion the refinement moves by at least this
+#: fraction of a voxel (at 60 mm from the centre).
+_HELD_OUT_MOVED_VOXELS = 0.1
+#: Coarse-scan residuals within this fraction of the lowest form a plateau of clock candidates.
+_PLATEAU = 1e-4
 #: CG iterations of x at each clock of the coarse grid's scan (warm-started from the same x).
 _SCAN_ITERATIONS = 6
 #: CG iterations of x at a trial theta of the line search (warm-started from the last x).
@@ -223,6 +229,21 @@ class _Problem:
             lam = lam_rel * om.shape[1]
             return cg(lambda v: op.normal(v) + lam * v, rhs, x0=x0, max_iterations=iterations,
                       tolerance=1e-6).x
+
+
+def clock_candidates(values: np.ndarray, best: int = 3, plateau: int = 5) -> list[int]:
+    """Indices of the clock-scan values (residuals at increasing clocks) to judge on the full
+    grid: the ``best`` lowest local minima, then up to ``plateau`` evenly spaced points of the
+    values within :data:`_PLATEAU` of the lowest. Such a plateau holds clocks the coarse grid
+    cannot tell apart: the readouts acquired during the moves lie outside its central k-space
+    (measured at 48^3: one value from -240 to -60 ms for a true -100 ms)."""
+    v = np.asarray(values, dtype=np.float64)
+    n = len(v)
+    minima = [i for i in range(n) if v[i] <= v[max(i - 1, 0)] and v[i] <= v[min(i + 1, n - 1)]]
+    out = sorted(minima, key=lambda i: v[i])[:best]
+    flat = np.nonzero(v <= v.min() * (1 + _PLATEAU))[0]
+    picks = flat[np.unique(np.linspace(0, len(flat) - 1, min(len(flat), plateau)).round().astype(int))]
+    return out + [int(i) for i in picks if int(i) not in out]
 
 
 def _curvature(prob: _Problem, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int],
@@ -393,8 +414,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                         found[float(c)] = scan(c)
             cs = np.array(sorted(found))
             v = np.array([found[float(c)] for c in cs])
-            minima = [i for i in range(len(v)) if v[i] <= v[max(i - 1, 0)] and v[i] <= v[min(i + 1, len(v) - 1)]]
-            minima = sorted(minima, key=lambda i: v[i])[:3]
+            minima = clock_candidates(v)
             # each judged after 5 CG iterations from zero (measured: the same ranking as after 12;
             # the candidates differ by several times what more iterations change)
             best: tuple[float, float, Tensor | None] = (math.inf, 0.0, None)
@@ -487,7 +507,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     with torch.no_grad():
         rel = prob_f.motion(theta)[hold] @ torch.linalg.inv(prob_f.motion(theta0)[hold])
         moved = torch.linalg.vector_norm(pose_features(rel, 60.0), dim=1).numpy()  # mm
-    changed_rows = moved >= max(0.2 * float(moved.max(initial=0.0)), 1e-3)
+    changed_rows = moved >= _HELD_OUT_MOVED_VOXELS * float(dv_full.min())
     # Per readout, the log of the ratio of its residuals: scale-free, so the few readouts at the
     # k-space centre (most of the energy) do not set the scatter alone.
     d = (torch.log(r0.clamp_min(1e-300)) - torch.log(r1.clamp_min(1e-300))).numpy()[changed_rows]

@@ -240,3 +240,15 @@ def test_refinement_of_an_r2_scan_with_acs_lines_moves_their_motion_too(tmp_path
     # imaging readouts and ACS lines with the given clock, then both again with the clock used
     assert [n for n, _ in seen] == [n_img, n_acs, n_img, n_acs]
     assert [c for _, c in seen] == [pytest.approx(12.44)] * 2 + [pytest.approx(used)] * 2
+
+
+def test_clock_candidates_take_the_minima_and_a_plateau() -> None:
+    from mocorecon.refine import clock_candidates
+
+    bumpy = np.array([5, 4, 3, 4, 5, 2, 5, 6, 1.5, 6, 7.0])  # local minima at 2, 5 and 8
+    assert clock_candidates(bumpy) == [8, 5, 2]  # lowest first; no plateau beyond the lowest
+    assert clock_candidates(bumpy, best=1) == [8]
+    flat = np.array([3, 2, 1, 1, 1, 1, 1, 1, 1, 2, 3.0])  # clocks 2..8 cannot be told apart
+    got = clock_candidates(flat)
+    assert len(set(got)) == len(got) and set(got) <= set(range(2, 9))
+    assert {2, 8} <= set(got) and len(got) >= 5  # the plateau's ends and points between them
