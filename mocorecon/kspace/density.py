@@ -15,7 +15,7 @@ constant per readout). The weights have two factors:
 Both factors depend only on the positions actually sampled, after the motion's rotation. Unlike
 weights fitted by a gridding kernel (Pipe-Menon), neither blurs the density across the edge of
 the sampled sphere or the oversampled centre. Measured on the 40^3 golden-angle validation
-kooshball (README, "Non-Cartesian data"): corrected vs motion-free NRMSE 0.065 with Pipe-Menon,
+kooshball (README, "Non-Cartesian data"): corrected vs motion-free NRMSE 0.061 with Pipe-Menon,
 0.051 with the ramp alone, 0.048 with both factors.
 """
 

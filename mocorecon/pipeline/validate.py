@@ -140,7 +140,7 @@ FULL: tuple[Scenario, ...] = (
              {"refined_over_target": 1.0, "clock_error_ms": 10.0, "rejected": 0.0, "rotation_error_deg": 2.0,
               "time_ratio": 15.0},
              note="rotation of X: target 0.5 deg not met (measured 1.39 deg); time: target 5x not met (measured "
-                  "11.8x); the image and clock limits are the issue's targets"),
+                  "10.4-11.8x); the image and clock limits are the issue's targets"),
 )
 
 #: The quick suite (under 3 minutes; smaller grids, fewer scenarios). Its thresholds were set
