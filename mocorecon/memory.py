@@ -28,6 +28,7 @@ import os
 from collections.abc import Sequence
 
 __all__ = [
+    "tune_allocator",
     "OVERHEAD", "OVERHEAD_PERCENT", "available_memory_bytes", "estimate_recon_bytes", "format_bytes",
     "parse_size", "memory_bound", "plan_coil_chunk", "process_rss_bytes", "espirit_chunk_voxels",
     "jobs_from_environment",
@@ -189,3 +190,25 @@ def format_bytes(n: float) -> str:
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
         n /= 1024
     return f"{n:.1f} EiB"
+
+
+def tune_allocator(threshold_bytes: int = 1 << 30) -> bool:
+    """Let glibc's malloc keep freed blocks up to ``threshold_bytes`` for reuse, instead of
+    returning every block above 32 MB to the system and faulting its pages in again on the next
+    allocation (the FFT outputs of every CG iteration: 268 MB each at 64^3 with 8 coils).
+
+    Sets ``M_MMAP_THRESHOLD`` and ``M_TRIM_THRESHOLD`` (``mallopt``) for the whole process;
+    the ``mocorecon`` CLI calls it at start (``MOCORECON_MALLOC=default`` in the environment
+    leaves malloc as it is). Measured on the 64^3 CLI bench: CG 4.7-5.3 s -> 3.2-3.5 s, the
+    whole CLI 12.5-13.5 s -> 9.1-10.1 s (README, "Performance"). Returns False where it cannot
+    apply (not glibc) or was turned off."""
+    if os.environ.get("MOCORECON_MALLOC", "").lower() == "default":
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        value = ctypes.c_int(min(int(threshold_bytes), 2**31 - 1))
+        return bool(libc.mallopt(-3, value)) and bool(libc.mallopt(-1, value))  # M_MMAP_, M_TRIM_THRESHOLD
+    except (OSError, AttributeError):
+        return False

@@ -42,8 +42,11 @@ import numpy as np
 import torch
 from bart_cfl import readcfl, writecfl
 
+from mocorecon.memory import tune_allocator
+
 
 def _fft_floor(n_coils: int, grid: tuple[int, ...]) -> float:
+    tune_allocator()  # malloc as the CLI sets it (freed FFT buffers kept for reuse)
     x = torch.randn(n_coils, *(2 * n for n in grid), dtype=torch.complex64)
     dims = (-3, -2, -1)
     torch.fft.ifftn(torch.fft.fftn(x, dim=dims), dim=dims)

@@ -4,6 +4,7 @@ measured peak resident memory stays under the bound."""
 from __future__ import annotations
 
 import json
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -79,7 +80,7 @@ warnings.simplefilter("ignore")
 import mocorecon.memory as memory
 import mocorecon.pipeline.run as run
 
-seen = {}
+seen = {"tuned": memory.tune_allocator() if sys.argv[2] == "tuned" else False}
 plan = memory.plan_coil_chunk
 def tight(bound, grid, coils, samples, states, raw_bytes, baseline=0):
     # the tightest bound the estimate allows: just above its minimum (one coil at a time)
@@ -99,9 +100,11 @@ print(json.dumps(seen))
 """
 
 
-def test_a_run_bounded_at_its_estimate_stays_under_it(moving: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("allocator", ["default", "tuned"])
+def test_a_run_bounded_at_its_estimate_stays_under_it(moving: Path, tmp_path: Path, allocator: str) -> None:
     """The estimate's minimum as the bound: the run goes one coil at a time and its
-    measured peak resident memory (VmHWM) is under the bound."""
+    measured peak resident memory (VmHWM) is under the bound, with malloc as it is and as the
+    CLI tunes it (:func:`mocorecon.memory.tune_allocator`: freed blocks kept for reuse)."""
     if not Path("/proc/self/status").exists():
         pytest.skip("needs Linux /proc to measure the peak")
     cfg = tmp_path / "recon.yaml"
@@ -114,10 +117,11 @@ def test_a_run_bounded_at_its_estimate_stays_under_it(moving: Path, tmp_path: Pa
     doc["output"] = str(tmp_path / "o.nii.gz")
     doc["motion_plot"] = None
     cfg.write_text(yaml.safe_dump(doc))
-    proc = subprocess.run([sys.executable, "-c", _BOUNDED_RUN, str(cfg)], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-c", _BOUNDED_RUN, str(cfg), allocator], capture_output=True, text=True,
                           timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     seen = json.loads(proc.stdout.strip().splitlines()[-1])
     assert seen["chunk"] == 1
+    assert seen["tuned"] is (allocator == "tuned" and platform.libc_ver()[0] == "glibc")
     assert seen["peak"] <= seen["bound"], seen
     assert (tmp_path / "o.nii.gz").exists()

@@ -28,6 +28,7 @@ from typing import Any
 
 from .._version import __version__
 from ..errors import ConfigError, InputError, MocoreconError
+from ..memory import tune_allocator
 from ..options import (
     BACKENDS,
     COIL_MAP_METHODS,
@@ -880,6 +881,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status (0 ok, 1 data problem, 2 usage/config problem)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
+    tune_allocator()  # freed FFT buffers kept for reuse (MOCORECON_MALLOC=default: off)
     try:
         args = _get_parser().parse_args(argv)
     except ConfigError as exc:

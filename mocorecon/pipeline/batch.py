@@ -192,6 +192,9 @@ def _worker_job(task: _Task, cfg: Any) -> tuple[str, str, float | None, list[str
 
     import mocorecon
 
+    from ..memory import tune_allocator
+
+    tune_allocator()  # as the CLI does, in the worker's own process
     worker = get_worker()
     where = f"Dask worker {worker.address}"
     version = getattr(mocorecon, "__version__", None)
