@@ -131,16 +131,16 @@ FULL: tuple[Scenario, ...] = (
              {"refined_over_target": 1.0, "clock_error_ms": 10.0, "rejected": 0.0, "rotation_error_deg": 2.0,
               "time_ratio": 15.0},
              note="rotation of X: target 0.5 deg not met (measured 1.0 deg: the training and held-out residuals "
-                  "are flat to 1e-4 relative along some rotations of X); time: target 5x not met (measured 7.9x; "
-                  "7-11x as the plain recon's time moves between 2.6 and 4.3 s on the shared machine); the image "
-                  "and clock limits are the issue's targets"),
+                  "are flat to 1e-4 relative along some rotations of X); time: target 5x not met (measured 7.9-10.7x; "
+                  "the plain recon takes 1.8-4.3 s on the shared machine, with and without the malloc tuning); "
+                  "the image and clock limits are the issue's targets"),
     Scenario("refinement_48", "the refinement case at 48^3 (a longer scan: the coarse grid misses the moves)",
              {"matrix": (48, 48, 48), "fov_mm": (220.0, 220.0, 220.0), "motion": "sudden", "max_rotation_deg": 12.0,
               "max_translation_mm": 8.0, "n_coils": 6}, "refine",
              {"refined_over_target": 1.0, "clock_error_ms": 10.0, "rejected": 0.0, "rotation_error_deg": 2.0,
               "time_ratio": 15.0},
              note="rotation of X: target 0.5 deg not met (measured 1.39 deg); time: target 5x not met (measured "
-                  "10.4-11.8x); the image and clock limits are the issue's targets"),
+                  "10.4-12.1x); the image and clock limits are the issue's targets"),
 )
 
 #: The quick suite (under 3 minutes; smaller grids, fewer scenarios). Its thresholds were set
