@@ -231,6 +231,13 @@ class _Problem:
                       tolerance=1e-6).x
 
 
+def _lowest_minima(v: np.ndarray, count: int) -> list[int]:
+    """Indices of the ``count`` lowest local minima of ``v`` (ends included), lowest first."""
+    n = len(v)
+    minima = [i for i in range(n) if v[i] <= v[max(i - 1, 0)] and v[i] <= v[min(i + 1, n - 1)]]
+    return sorted(minima, key=lambda i: v[i])[:count]
+
+
 def clock_candidates(values: np.ndarray, best: int = 3, plateau: int = 5) -> list[int]:
     """Indices of the clock-scan values (residuals at increasing clocks) to judge on the full
     grid: the ``best`` lowest local minima, then up to ``plateau`` evenly spaced points of the
@@ -238,9 +245,7 @@ def clock_candidates(values: np.ndarray, best: int = 3, plateau: int = 5) -> lis
     cannot tell apart: the readouts acquired during the moves lie outside its central k-space
     (measured at 48^3: one value from -240 to -60 ms for a true -100 ms)."""
     v = np.asarray(values, dtype=np.float64)
-    n = len(v)
-    minima = [i for i in range(n) if v[i] <= v[max(i - 1, 0)] and v[i] <= v[min(i + 1, n - 1)]]
-    out = sorted(minima, key=lambda i: v[i])[:best]
+    out = _lowest_minima(v, best)
     flat = np.nonzero(v <= v.min() * (1 + _PLATEAU))[0]
     picks = flat[np.unique(np.linspace(0, len(flat) - 1, min(len(flat), plateau)).round().astype(int))]
     return out + [int(i) for i in picks if int(i) not in out]
@@ -406,9 +411,8 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             step_u = clock_search_step_s / _SCALE[0]
             c2 = np.arange(-bounds[0], bounds[0] + 1e-9, 2 * step_u)
             v2 = np.array([scan(c) for c in c2])
-            m2 = [i for i in range(len(v2)) if v2[i] <= v2[max(i - 1, 0)] and v2[i] <= v2[min(i + 1, len(v2) - 1)]]
             found: dict[float, float] = {float(c2[i]): float(v2[i]) for i in range(len(v2))}
-            for i in sorted(m2, key=lambda i: v2[i])[:3]:
+            for i in _lowest_minima(v2, 3):
                 for c in (c2[i] - step_u, c2[i] + step_u):
                     if abs(c) <= bounds[0] + 1e-9 and float(c) not in found:
                         found[float(c)] = scan(c)

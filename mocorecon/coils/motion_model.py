@@ -146,6 +146,12 @@ def _extension_voxels(poses: Tensor, cal: Tensor, dv: Tensor, radius_mm: float) 
     return int(math.ceil(d / float(dv.min()))) + 1
 
 
+def _largest_state(model: CoilModel) -> int:
+    """The state with most readouts (``model.state`` must be set)."""
+    assert model.state is not None
+    return int(torch.bincount(model.state, minlength=model.maps.shape[0]).argmax())
+
+
 def map_mismatch(model: CoilModel) -> float:
     """Relative RMS difference between every state's maps and the largest state's, weighted by
     the readouts of each state: ``sqrt(sum_s n_s ||C_s - C_L||^2 / (N ||C_L||^2))``, ``L`` the
@@ -153,8 +159,7 @@ def map_mismatch(model: CoilModel) -> float:
     if model.maps.shape[0] < 2 or model.state is None:
         return 0.0
     n = torch.bincount(model.state, minlength=model.maps.shape[0]).to(torch.float64)
-    big = int(n.argmax())
-    ref = model.maps[big]
+    ref = model.maps[_largest_state(model)]
     dims = tuple(range(1, model.maps.ndim))
     diff = ((model.maps - ref).abs() ** 2).sum(dim=dims).to(torch.float64)
     return float(torch.sqrt((n * diff).sum() / (n.sum() * (ref.abs() ** 2).sum().to(torch.float64))))
@@ -168,7 +173,7 @@ def fewest_states(model: CoilModel, tolerance: float) -> CoilModel:
     info = {**model.info, "map_mismatch": round(eps, 4)}
     if model.maps.shape[0] < 2 or model.state is None or eps > tolerance:
         return CoilModel(model.maps, model.state, model.mode, info, model.poses)
-    big = int(torch.bincount(model.state, minlength=model.maps.shape[0]).argmax())
+    big = _largest_state(model)
     info["one_state"] = f"maps of all {model.maps.shape[0]} states within {tolerance:g} of the largest state's"
     poses = None if model.poses is None else model.poses[big : big + 1]
     return CoilModel(model.maps[big : big + 1], None, "dominant", info, poses)
