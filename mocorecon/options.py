@@ -32,9 +32,9 @@ OUT_OF_RANGE = ("error", "clamp")
 #: Units of a stored non-Cartesian trajectory (``auto``: normalized when ``max |traj| <= 0.5``).
 TRAJECTORY_UNITS = ("auto", "cycles_per_fov", "normalized")
 
-#: Density compensation of non-Cartesian samples (``auto``: the analytic ramp for radial
-#: trajectories, Pipe-Menon for other non-Cartesian ones, none for Cartesian data;
-#: :mod:`mocorecon.kspace.density`).
+#: Density compensation of non-Cartesian samples (``auto``: for radial trajectories the analytic
+#: ramp times each spoke's share of directions, Pipe-Menon for other non-Cartesian ones, none for
+#: Cartesian data; :mod:`mocorecon.kspace.density`).
 DENSITY_COMPENSATIONS = ("auto", "none", "pipe_menon", "ramp")
 
 #: CG preconditioner (:mod:`mocorecon.operators.preconditioner`).

@@ -67,7 +67,8 @@ LAMBDA_STILL = 1e-3
 #: mostly noise).
 LAMBDA_MOVING = 1e-2
 #: ``lambda: auto`` for density-compensated non-Cartesian samples. Measured on the 40^3
-#: golden-angle kooshball: corrected vs motion-free 0.051 (0.1: 0.061, 0.01: 0.15).
+#: golden-angle kooshball with the ramp weights alone: corrected vs motion-free 0.051 (0.1:
+#: 0.061, 0.01: 0.15; 0.4: 0.056); with the spokes' direction shares too: 0.0485.
 LAMBDA_WEIGHTED = 0.2
 
 

@@ -252,8 +252,8 @@ def _recon_parser(sub: Any) -> argparse.ArgumentParser:
     g.add_argument("--preconditioner", choices=PRECONDITIONERS,
                    help=f"CG preconditioner: circulant (T. Chan's, from the Toeplitz kernel) {d('preconditioner')}")
     g.add_argument("--density-compensation", choices=DENSITY_COMPENSATIONS,
-                   help="weights of non-Cartesian samples: the analytic ramp for radial trajectories, "
-                        f"Pipe-Menon for others (auto) {d('density_compensation')}")
+                   help="weights of non-Cartesian samples: the analytic ramp times each spoke's share of "
+                        f"directions for radial trajectories, Pipe-Menon for others (auto) {d('density_compensation')}")
     g.add_argument("--max-memory", metavar="SIZE",
                    help="memory the run may use, e.g. 8G or 500M: coils are processed in chunks to stay under "
                         "it, and a run that would need more is refused before it starts (default: auto, 75%% of "
