@@ -51,6 +51,7 @@ from .operators.cartesian import CartesianSenseOp, grid_samples
 from .operators.encoding import EncodingOperator
 from .operators.nufft import resolve_backend
 from .operators.preconditioner import circulant_preconditioner
+from .operators.support import box_of_maps
 from .options import DENSITY_COMPENSATIONS, PRECONDITIONERS
 from .solvers.cg import cg
 
@@ -116,6 +117,10 @@ class ReconOptions:
     coil_chunk : int
         Coils processed together by the NUFFTs and the Toeplitz operator (bounds memory;
         ``max_memory`` picks it).
+    support_box : bool
+        Solve on the bounding box of the maps' support, where the image can be non-zero
+        (:mod:`mocorecon.operators.support`): exact, and about half the grid with 2x readout
+        oversampling. False: the whole grid (for comparisons).
     device : str
         ``cpu``, ``cuda`` or ``auto``.
     dtype : torch.dtype
@@ -131,13 +136,14 @@ class ReconOptions:
     coil_maps_method: str = "auto"
     max_states: int = 4
     state_tolerance_mm: float = 2.0
-    state_map_tolerance: float = 0.09
+    state_map_tolerance: float = 0.075
     state_radius_mm: float = 60.0
     toeplitz: bool = True
     calibration_size: int = 24
     density_compensation: str = "auto"
     preconditioner: str = "none"
     coil_chunk: int = 8
+    support_box: bool = True
     device: str = "cpu"
     dtype: torch.dtype = torch.complex64
 
@@ -438,7 +444,8 @@ def reconstruct_samples(
                                voxel_size_mm=dv, max_states=opt.max_states, tolerance_mm=opt.state_tolerance_mm,
                                radius_mm=opt.state_radius_mm, physical=not normalize)
         if model.mode == "states":  # auto: one state when the maps barely differ; states: recorded only
-            model = fewest_states(model, opt.state_map_tolerance if opt.coil_mode == "auto" else -1.0)
+            model = fewest_states(model, opt.state_map_tolerance if opt.coil_mode == "auto" else -1.0,
+                                   opt.calibration_size)
         maps, state_index, mode_used, state_motion = model.maps, model.state, model.mode, model.poses
         map_info.update(model.info)
     if W is not None and coil_maps is None:  # estimated maps see the data's coil mixing
@@ -482,6 +489,7 @@ def reconstruct_samples(
         else LAMBDA_STILL if B is None else LAMBDA_MOVING
     lam_abs = lam_rel * (float(diag[on].mean()) if bool(on.any()) else float(K))
     gridded = grid_samples(y, omega, im_size) if (B is None and n_states == 1) else None
+    box = None
     if gridded is not None:  # motion-free Cartesian fast path: masked FFTs
         ygrid, weight = gridded
         op: Any = CartesianSenseOp(maps[0], weight)
@@ -489,7 +497,12 @@ def reconstruct_samples(
         normal = op.normal
         backend_used = "cartesian-fft"
     else:
-        op = EncodingOperator(maps, omega, phi if B is not None else None, state=state,
+        box = box_of_maps(maps, im_size) if opt.support_box else None
+        phi_solve = phi if B is not None else None
+        if box is not None:  # the image is zero outside the maps' support: solve on its box
+            phi_solve = box.phase(omega) if phi_solve is None else phi_solve + box.phase(omega)
+            map_info["solve_box"] = {"start": list(box.start), "size": list(box.size)}
+        op = EncodingOperator(maps if box is None else box.crop(maps), omega, phi_solve, state=state,
                               backend=backend, toeplitz=opt.toeplitz, dtype=opt.dtype, weights=weights,
                               coil_chunk=opt.coil_chunk)
         rhs = op.weighted_adjoint(y)
@@ -501,15 +514,20 @@ def reconstruct_samples(
 
     precond = None
     if opt.preconditioner == "circulant" and isinstance(op, EncodingOperator) and opt.toeplitz:
-        precond = circulant_preconditioner(op.toeplitz_normal().kernels, im_size, lam_abs)
+        precond = circulant_preconditioner(op.toeplitz_normal().kernels, op.im_size, lam_abs)
+    cg_callback = callback
+    if box is not None and callback is not None:
+        def cg_callback(it: int, x: Tensor, rel: Tensor) -> None:
+            callback(it, box.embed(x), rel)
     t3 = time.perf_counter()
     res = cg(lambda x: normal(x) + lam_abs * x, rhs, max_iterations=opt.max_iterations,
              tolerance=opt.tolerance, image_tolerance=opt.image_tolerance or None, preconditioner=precond,
-             callback=callback)
+             callback=cg_callback)
     if dev.type == "cuda":  # pragma: no cover
         torch.cuda.synchronize()
     timings["cg_s"] = time.perf_counter() - t3
-    image = (res.x.to(torch.complex128) * scale).to(opt.dtype)
+    x = res.x if box is None else box.embed(res.x)
+    image = (x.to(torch.complex128) * scale).to(opt.dtype)
     if not bool(torch.isfinite(torch.view_as_real(image)).all()):
         raise InputError("reconstruct: the image has non-finite voxels")
     if not bool((image != 0).any()):

@@ -1,8 +1,10 @@
 """coil_mode auto's one-state rule (mocorecon.coils.motion_model.fewest_states).
 
 Truth: a two-state model whose second maps are the first times (1 + d): the readout-weighted
-relative RMS mismatch is then d * sqrt(n_1 / N) by hand. End to end, a moving scan's sidecar
-reports the mismatch, and one state is used only below the tolerance.
+relative RMS mismatch is then d * sqrt(n_1 / N) by hand. The mismatch is taken at the maps' own
+resolution: their central Fourier coefficients (numpy's FFT, cropped, is the truth), so detail
+finer than the calibration region does not count. End to end, a moving scan's sidecar reports
+the mismatch, and one state is used only below the tolerance.
 """
 
 from __future__ import annotations
@@ -11,11 +13,12 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import yaml
 
-from mocorecon.coils.motion_model import CoilModel, fewest_states, map_mismatch
+from mocorecon.coils.motion_model import CoilModel, central_coefficients, fewest_states, map_mismatch
 
 
 def _two_states(d: float) -> CoilModel:
@@ -41,8 +44,38 @@ def test_mismatch_by_hand_and_the_tolerance() -> None:
     assert map_mismatch(single) == 0.0 and fewest_states(single, 0.0).maps.shape[0] == 1
 
 
+@pytest.mark.parametrize("shape,sizes", [((20, 9, 16), (6, 5, 24)), ((13, 8), (4, 7))])
+def test_central_coefficients_are_the_cropped_fft(shape: tuple[int, ...], sizes: tuple[int, ...]) -> None:
+    rng = np.random.default_rng(1)
+    x = rng.standard_normal((2, 3, *shape)) + 1j * rng.standard_normal((2, 3, *shape))
+    axes = tuple(range(-len(shape), 0))
+    spec = np.fft.fftshift(np.fft.fftn(x, axes=axes), axes=axes)  # index n // 2 is frequency 0
+    crop = (Ellipsis,) + tuple(slice(n // 2 - min(m, n) // 2, n // 2 - min(m, n) // 2 + min(m, n))
+                               for n, m in zip(shape, sizes))
+    got = central_coefficients(torch.as_tensor(x, dtype=torch.complex128), sizes).numpy()
+    np.testing.assert_allclose(got, spec[crop], rtol=1e-10, atol=1e-9)
+
+
+def test_detail_finer_than_the_calibration_does_not_count() -> None:
+    """State 0 = smooth maps + a checkerboard (the grid's Nyquist frequency), state 1 = the
+    smooth maps: nothing differs within the central 8 coefficients, so the mismatch is 0
+    there, and the full-grid one (calibration_size = the grid) is the checkerboard's share."""
+    n = 16
+    z, y, x = torch.meshgrid(*(torch.arange(n, dtype=torch.float64),) * 3, indexing="ij")
+    smooth = torch.stack([torch.exp(1j * 2 * math.pi * (x + c * y) / n) for c in range(2)])  # (2, n, n, n)
+    checker = 0.3 * (-1.0) ** (x + y + z)
+    maps = torch.stack([smooth + checker, smooth]).to(torch.complex128)
+    model = CoilModel(maps, torch.tensor([0, 1, 1, 1]), "states", poses=None)
+    assert map_mismatch(model, calibration_size=8) == pytest.approx(0.0, abs=1e-12)
+    # full grid: ||checker|| per coil over ||smooth|| per coil (|smooth| = 1), weighted by 1/4
+    assert map_mismatch(model, calibration_size=n) == pytest.approx(0.3 * math.sqrt(1 / 4), rel=1e-9)
+    assert fewest_states(model, 0.01, calibration_size=8).maps.shape[0] == 1
+    assert fewest_states(model, 0.01, calibration_size=n).maps.shape[0] == 2
+
+
 def test_sidecar_reports_the_mismatch(tmp_path: Path) -> None:
     from mocorecon.pipeline.run import reconstruct
+    from mocorecon.reconstruction import ReconOptions
     from mocorecon.sim.simulate import simulate
 
     sim = simulate(tmp_path / "d", matrix=(16, 16, 12), fov_mm=(220.0, 220.0, 165.0), n_coils=4,
@@ -58,4 +91,4 @@ def test_sidecar_reports_the_mismatch(tmp_path: Path) -> None:
     eps = side["states"]["coil_map_mismatch"]
     assert side["states"]["coil_mode"] == "states" and side["states"]["motion_states"] > 1 and eps > 0
     assert side["auto"]["coil_map_mismatch"] == eps
-    assert side["auto"]["coil_mode"] == ("dominant" if eps <= 0.09 else "states")
+    assert side["auto"]["coil_mode"] == ("dominant" if eps <= ReconOptions().state_map_tolerance else "states")

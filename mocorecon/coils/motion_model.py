@@ -33,7 +33,7 @@ from ..motion.states import dominant_state, motion_states, pose_features
 from ..options import COIL_MODES
 from .resample import dilate, extend_maps, normalize_maps, resample_maps, resample_mask, resample_unit_maps
 
-__all__ = ["COIL_MODES", "CoilModel", "fewest_states", "map_mismatch", "reference_maps"]
+__all__ = ["COIL_MODES", "CoilModel", "central_coefficients", "fewest_states", "map_mismatch", "reference_maps"]
 
 
 
@@ -152,24 +152,50 @@ def _largest_state(model: CoilModel) -> int:
     return int(torch.bincount(model.state, minlength=model.maps.shape[0]).argmax())
 
 
-def map_mismatch(model: CoilModel) -> float:
+def central_coefficients(maps: Tensor, sizes: tuple[int, ...]) -> Tensor:
+    """The central Fourier coefficients of maps (..., *N): ``sizes[a]`` frequencies per axis
+    (``-m//2 .. m - m//2 - 1``, all of them where ``N_a <= m``), by one small DFT matrix per
+    axis (memory-light: the first contraction already shrinks the largest axis).
+    Returns (..., *sizes)."""
+    nd = len(sizes)
+    out = maps
+    for a, (n, m) in enumerate(zip(maps.shape[maps.ndim - nd:], sizes)):
+        m = min(int(m), n)
+        k = torch.arange(-(m // 2), m - m // 2, dtype=torch.float64, device=maps.device)
+        idx = torch.arange(n, dtype=torch.float64, device=maps.device)
+        dft = torch.exp(-2j * math.pi * k[:, None] * idx[None, :] / n).to(maps.dtype)  # (m, n)
+        axis = maps.ndim - nd + a
+        out = torch.movedim(torch.tensordot(out, dft, dims=([axis], [1])), -1, axis)
+    return out
+
+
+def map_mismatch(model: CoilModel, calibration_size: int = 24) -> float:
     """Relative RMS difference between every state's maps and the largest state's, weighted by
-    the readouts of each state: ``sqrt(sum_s n_s ||C_s - C_L||^2 / (N ||C_L||^2))``, ``L`` the
-    state with most readouts, ``N`` all readouts. 0 for one state."""
+    the readouts of each state, at the maps' own resolution:
+    ``sqrt(sum_s n_s ||P (C_s - C_L)||^2 / (N ||P C_L||^2))``, ``L`` the state with most
+    readouts, ``N`` all readouts, ``P`` the central ``calibration_size`` Fourier coefficients
+    per axis (the region the maps were estimated from). 0 for one state.
+
+    The low-pass makes the measure independent of the grid. On the full grid the same scan
+    gave 0.068 at 24^3 and 0.088 at 80^3 (and above 0.09 at 128^3), growing with the sharp
+    detail of the support's edge and of the maps' extension; through ``P`` it gives
+    0.061-0.066 at every size from 24^3 to 128^3 (README, "Coil model")."""
     if model.maps.shape[0] < 2 or model.state is None:
         return 0.0
+    nd = model.maps.ndim - 2
     n = torch.bincount(model.state, minlength=model.maps.shape[0]).to(torch.float64)
-    ref = model.maps[_largest_state(model)]
-    dims = tuple(range(1, model.maps.ndim))
-    diff = ((model.maps - ref).abs() ** 2).sum(dim=dims).to(torch.float64)
+    low = central_coefficients(model.maps, (calibration_size,) * nd)
+    ref = low[_largest_state(model)]
+    dims = tuple(range(1, low.ndim))
+    diff = ((low - ref).abs() ** 2).sum(dim=dims).to(torch.float64)
     return float(torch.sqrt((n * diff).sum() / (n.sum() * (ref.abs() ** 2).sum().to(torch.float64))))
 
 
-def fewest_states(model: CoilModel, tolerance: float) -> CoilModel:
+def fewest_states(model: CoilModel, tolerance: float, calibration_size: int = 24) -> CoilModel:
     """One state (the largest one's maps and pose) when :func:`map_mismatch` is at most
     ``tolerance``, else ``model``: one Toeplitz kernel and one FFT pair per coil per CG
     iteration instead of one per state. The sidecar gets the mismatch either way."""
-    eps = map_mismatch(model)
+    eps = map_mismatch(model, calibration_size)
     info = {**model.info, "map_mismatch": round(eps, 4)}
     if model.maps.shape[0] < 2 or model.state is None or eps > tolerance:
         return CoilModel(model.maps, model.state, model.mode, info, model.poses)
