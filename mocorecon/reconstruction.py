@@ -49,7 +49,7 @@ from .kspace.density import radial_dimensions, radial_ramp, spoke_direction_weig
 from .memory import espirit_chunk_voxels
 from .operators.cartesian import CartesianSenseOp, grid_samples
 from .operators.encoding import EncodingOperator
-from .operators.nufft import resolve_backend
+from .operators.nufft import fast_options, resolve_backend
 from .operators.preconditioner import circulant_preconditioner
 from .operators.support import box_of_maps
 from .options import DENSITY_COMPENSATIONS, PRECONDITIONERS
@@ -504,8 +504,8 @@ def reconstruct_samples(
             map_info["solve_box"] = {"start": list(box.start), "size": list(box.size)}
         op = EncodingOperator(maps if box is None else box.crop(maps), omega, phi_solve, state=state,
                               backend=backend, toeplitz=opt.toeplitz, dtype=opt.dtype, weights=weights,
-                              coil_chunk=opt.coil_chunk)
-        rhs = op.weighted_adjoint(y)
+                              coil_chunk=opt.coil_chunk, **(fast_options(opt.dtype) if opt.toeplitz else {}))
+        rhs = op.weighted_adjoint(y)  # (with the Toeplitz kernel's accuracy: E^H W E's)
         if opt.toeplitz:
             op.toeplitz_normal()  # kernels now, so the timing says where time goes
         normal = op.normal

@@ -29,6 +29,8 @@ sample positions is :func:`mocorecon.operators.nufft.nufft_forward`).
   the curvature at fixed ``x`` (central differences of the gradient on the coarse grid,
   forward ones on the full grid), corrected by BFGS updates from the projected gradients (the
   fixed-``x`` curvature overstates the projected problem's, so plain steps fall short).
+- **Solve box**: ``x`` lives on the bounding box of the maps' support (where the image can be
+  non-zero; :mod:`mocorecon.operators.support`), as in the plain recon.
 - **Coil compression**: the data and the maps take one SVD coil transform keeping
   ``coil_energy`` (95%) of the data's energy (6 -> 4 coils on the validation case: 1.4x faster,
   the same image; 90%, 3 coils, measured to lose the clock).
@@ -66,6 +68,7 @@ from .motion.interpolation import interpolate_poses
 from .motion.states import pose_features
 from .operators.encoding import EncodingOperator
 from .operators.nufft import nufft_forward, resolve_backend
+from .operators.support import box_of_maps
 from .solvers.cg import cg
 
 __all__ = ["RefinementResult", "clock_candidates", "refine_calibration", "REFINABLE"]
@@ -152,7 +155,12 @@ class _Problem:
         self.S0, self.S0_inv = S0, torch.linalg.inv(S0)
         if maps.ndim == k_nom.shape[-1] + 1:
             maps = maps[None]
-        self.maps, self.dv = maps, dv  # (n_states, C, *N)
+        # the image is zero outside the maps' support: x lives on its bounding box (exact; the
+        # box's offset is one more phase per sample)
+        self.box = box_of_maps(maps, maps.shape[2:])
+        if self.box is not None:
+            maps = self.box.crop(maps)
+        self.maps, self.dv = maps, dv  # (n_states, C, *box)
         # the logical-frame pose of each motion state's maps (n_states, 4, 4): every readout takes
         # the maps of the state nearest to its motion at the current theta
         self.state_features = None if state_poses is None else pose_features(state_poses.to(torch.float64), 60.0)
@@ -201,7 +209,8 @@ class _Problem:
         B = self.motion(theta)[rows]
         aug = augment_kspace(self.k_nom[rows], B)
         om = (aug.k_rotated * self.dv)[mask].T.clamp(-math.pi, math.pi)
-        return om.contiguous(), aug.phi[mask]
+        phi = aug.phi[mask] if self.box is None else aug.phi[mask] + self.box.phase(om)
+        return om.contiguous(), phi
 
     def residual(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor) -> Tensor:
         """``||E(theta) x - y||^2 / ||y||^2`` over the samples ``mask`` (r, S) of ``rows``."""

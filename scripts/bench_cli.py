@@ -15,8 +15,10 @@ camera log with a cross-calibration and a clock offset) with moderate intra-scan
 - time to BART's NRMSE: the CLI capped at 1, 2, ... iterations (``--iterations k
   --image-tolerance 0``) until its NRMSE against the truth is at most BART's, timed the same way.
 - ``floor_iter_s``: C x (FFT + IFFT) on the 2x grid of the solve grid (the encoded FOV: twice
-  the matrix along the readout), timed in this process: what one Toeplitz CG iteration cannot
-  beat.
+  the matrix along the readout), timed in this process: what one Toeplitz CG iteration on the
+  whole solve grid cannot beat. CG runs on the maps' support box (``solve_box`` in the sidecar,
+  about half the readout axis here), so it can; ``floor_box_iter_s`` is the same floor on that
+  box, the overhead's measure.
 
 NRMSE: least-squares-scaled, against the analytic truth, inside ``|truth| > 1%`` (the
 validation suite's metric). BART's image is matched to the truth over the axis mirrors
@@ -162,6 +164,10 @@ def main(argv: list[str] | None = None) -> int:
     res["cli_nrmse_vs_truth"] = nrmse(np.asarray(nib.load(str(out)).dataobj), truth)
     grid = (2 * N, N, N)
     res["floor_iter_s"] = _fft_floor(C, grid)
+    box = side["solver"][0].get("solve_box")
+    if box is not None:  # CG ran on the maps' support box: its own FFT floor, for the overhead
+        res["solve_box"] = box["size"]
+        res["floor_box_iter_s"] = _fft_floor(C, tuple(box["size"]))
     if not args.no_bart and shutil.which("bart"):
         print("# running bart ecalib + pics", flush=True)
         b = run_bart(config, args.bart_iterations, 1e-3)
@@ -215,6 +221,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"engine: coil maps {eng['coil_maps_s']:.2f} s, kernels and rhs {eng['operator_and_rhs_s']:.2f} s, "
           f"CG {eng['cg_s']:.2f} s ({res['cli_motion_states']} motion state(s): "
           f"{res['cg_iter_per_state_over_floor']:.2f} x floor per iteration per state, target <= 1.2)")
+    if "floor_box_iter_s" in res:
+        fb = res["floor_box_iter_s"]
+        res["cg_iter_per_state_over_box_floor"] = per_state / fb
+        print(f"solve box {'x'.join(map(str, res['solve_box']))} of {'x'.join(map(str, grid))}: its own floor "
+              f"{fb:.3f} s, CG {res['cg_iter_per_state_over_box_floor']:.2f} x that per iteration per state")
     print(f"CLI / floor_iter_s = {res['cli_s'] / f:.1f} (128^3 target <= 25)")
     if args.json:
         args.json.write_text(json.dumps(res, indent=2))

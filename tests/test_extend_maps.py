@@ -59,3 +59,24 @@ def test_resampling_only_the_kept_support_is_exact() -> None:
     kept = resample_unit_maps(maps, B, (2.0, 2.0, 2.5), where=support)
     torch.testing.assert_close(kept, full * support, rtol=1e-5, atol=1e-6)  # float32 rounding
     assert bool((kept[:, :, ~support] == 0).all()) and bool((kept[:, :, support].abs() > 0).any())
+
+
+def test_normalize_maps_at_any_scale() -> None:
+    """Unit root-sum-of-squares at scales where the plain norm overflows or underflows in
+    float32 (1e25, 1e-25) as at O(1); zero outside the mask and where every coil is zero."""
+    torch.manual_seed(2)
+    N = (6, 5)
+    base = torch.randn(3, *N, dtype=torch.complex64)
+    base[:, 0, 0] = 0
+    mask = torch.ones(N, dtype=torch.bool)
+    mask[5, 4] = False
+    direction = base / torch.linalg.vector_norm(base.to(torch.complex128), dim=0).clamp_min(1e-300).to(torch.float32)
+    for scale in (1.0, 1e25, 1e-25):  # (float32's normal range: denormal maps are out of scope)
+        out = normalize_maps(base * scale, mask)
+        assert bool(torch.isfinite(torch.view_as_real(out)).all())
+        rss = (out.abs().to(torch.float64) ** 2).sum(0)
+        on = mask.clone()
+        on[0, 0] = False
+        torch.testing.assert_close(rss[on], torch.ones(int(on.sum()), dtype=torch.float64), rtol=1e-5, atol=1e-5)
+        assert float(rss[~on].abs().max()) == 0.0
+        torch.testing.assert_close(out[:, on], direction[:, on], rtol=1e-4, atol=1e-5)

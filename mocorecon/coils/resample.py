@@ -80,11 +80,20 @@ def upsample_centered(x: Tensor, shape: tuple[int, ...]) -> Tensor:
 
 def normalize_maps(maps: Tensor, mask: Tensor | None = None) -> Tensor:
     """Scale maps (..., C, *N) so that ``sum_c |C_c|^2 = 1`` at every voxel (zero outside
-    ``mask`` (*N) and where all coils are zero). Overflow-safe: each voxel is divided by its
-    largest coil magnitude before squaring."""
+    ``mask`` (*N) and where all coils are zero). Overflow-safe: where the plain norm could
+    overflow or underflow, each voxel is divided by its largest coil magnitude before squaring."""
     nd = mask.ndim if mask is not None else maps.ndim - 1
     cdim = maps.ndim - nd - 1
-    peak = maps.abs().amax(cdim, keepdim=True)
+    mag = maps.abs()
+    peak = mag.amax(cdim, keepdim=True)
+    norm = torch.sqrt(mag.square_().sum(cdim, keepdim=True))
+    low = torch.finfo(norm.dtype).tiny ** 0.4  # squares of coils this small could underflow
+    if bool(torch.isfinite(norm).all()) and not bool(((peak > 0) & (norm < low)).any()):
+        # the usual case (maps O(1), e.g. unit eigenvectors): no overflow or underflow possible
+        inv = torch.where(norm > 0, 1 / torch.where(norm > 0, norm, torch.ones_like(norm)), torch.zeros_like(norm))
+        if mask is not None:
+            inv = inv * mask.to(inv.dtype)
+        return maps * inv
     safe = torch.where(peak > 0, peak, torch.ones_like(peak))
     scaled = maps / safe
     norm = torch.sqrt((scaled.abs() ** 2).sum(cdim, keepdim=True))

@@ -40,6 +40,9 @@ class EncodingOperator(LinearOperator):
         Apply ``normal`` with the Toeplitz operator (default) instead of a NUFFT pair.
     coil_chunk : int
         Coils transformed together (bounds the NUFFT and FFT workspaces).
+    eps, upsampfac : float, optional
+        finufft's accuracy and upsampling for ``forward`` and ``adjoint`` (see
+        :class:`~mocorecon.operators.nufft.NUFFT`).
     weights : Tensor, shape (K,), optional
         Real sample weights ``W`` (density compensation). ``normal`` is then
         ``E^H W E`` and :meth:`weighted_adjoint` gives ``E^H W y``: the weighted least-squares
@@ -49,7 +52,8 @@ class EncodingOperator(LinearOperator):
 
     def __init__(self, maps: Tensor, omega: Tensor, phi: Tensor | None = None, *,
                  state: Tensor | None = None, backend: str = "auto", toeplitz: bool = True,
-                 dtype: torch.dtype = torch.complex64, weights: Tensor | None = None, coil_chunk: int = 8) -> None:
+                 dtype: torch.dtype = torch.complex64, weights: Tensor | None = None, coil_chunk: int = 8,
+                 eps: float = 1e-6, upsampfac: float | None = None) -> None:
         if maps.ndim == omega.shape[0] + 1:
             maps = maps[None]
         n_states, n_coils = maps.shape[:2]
@@ -73,7 +77,7 @@ class EncodingOperator(LinearOperator):
         start = 0
         for c in counts:
             self.nuffts.append(NUFFT(im_size, omega_sorted[:, start : start + c], backend=backend,
-                                     dtype=dtype))
+                                     dtype=dtype, eps=eps, upsampfac=upsampfac))
             start += c
         self.backend = self.nuffts[0].backend if len(self.nuffts) else backend
         self.phase = PhaseOp(phi) if phi is not None else None

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from .base import LinearOperator
-from .nufft import NUFFT
+from .nufft import NUFFT, fast_options
 
 __all__ = ["toeplitz_kernel", "ToeplitzNormal"]
 
@@ -44,9 +44,7 @@ def toeplitz_kernel(omega: Tensor, im_size: Sequence[int], weights: Tensor | Non
         else weights.to(dtype)
     # complex64: finufft at upsampfac 1.25 and eps 3e-5 (the float32 floor there), 3.6x faster on
     # the 2x grid than the default, kernel FFT within 5e-5 of an exact one (measured at 128x64x64)
-    fast = dtype == torch.complex64
-    K = NUFFT(grid2, omega, backend=backend, dtype=dtype, eps=3e-5 if fast else 1e-6,
-              upsampfac=1.25 if fast else None).adjoint(w)  # index m + N holds K[m]
+    K = NUFFT(grid2, omega, backend=backend, dtype=dtype, **fast_options(dtype)).adjoint(w)  # m + N holds K[m]
     K = torch.fft.ifftshift(K)
     return torch.fft.fftn(K)
 

@@ -722,7 +722,9 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
         "slice_groups": slice_groups,
         "solver": [{"volume": r["volume"], "slice": r["slice"], "iterations": r["iterations"],
                     "residual_history": r["residuals"], "lambda": r["lambda"],
-                    "density_compensation": r["coil_maps"].get("density_compensation", "none")}
+                    "density_compensation": r["coil_maps"].get("density_compensation", "none"),
+                    # the support's bounding box CG solved on (null: the whole solve grid)
+                    "solve_box": r["coil_maps"].get("solve_box")}
                    for r in per_recon],
         "backend": per_recon[0]["backend"], "coil_mode": per_recon[0]["coil_mode"],
         "motion_states": max(r["motion_states"] for r in per_recon),
