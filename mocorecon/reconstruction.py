@@ -102,7 +102,8 @@ class ReconOptions:
         Motion-state binning (see :func:`mocorecon.motion.states.motion_states`).
     state_map_tolerance : float
         ``coil_mode: auto`` keeps one state when every state's maps are within this relative
-        RMS mismatch of the largest state's (:func:`mocorecon.coils.motion_model.fewest_states`).
+        RMS mismatch of the largest state's, at the maps' own resolution (the central
+        ``calibration_size`` Fourier coefficients; :func:`mocorecon.coils.motion_model.fewest_states`).
     toeplitz : bool
         Use the Toeplitz normal operator (else a NUFFT pair per iteration).
     calibration_size : int
@@ -224,11 +225,11 @@ def _auto_coil_mode(B: Tensor, opt: ReconOptions) -> str:
     when every state's maps are within ``state_map_tolerance`` (relative RMS) of the largest
     state's (:func:`~mocorecon.coils.motion_model.fewest_states`).
 
-    Measured (README "Coil model"): with a map mismatch up to 0.08 (3D Cartesian moderate
-    motion, 40^3 to 64^3, R=2 included) one state costs at most 0.8% NRMSE and halves the
-    time or better; at 0.106 (a 2D stack, 0.0228 vs 0.0283 against motion-free) and 0.143 (3D,
-    three sudden moves up to 12 deg, 0.0509 vs 0.0535) the states are needed. Each extra state
-    costs one Toeplitz kernel and its FFTs per CG iteration.
+    Measured (README "Coil model"; the mismatch at the maps' resolution): up to 0.066 (3D
+    Cartesian moderate motion, 40^3 to 128^3, R=2 included) one state costs at most 0.8% NRMSE
+    and halves the time or better; at 0.091 (a 2D stack, 0.0228 vs 0.0283 against motion-free)
+    and 0.132 (3D, three sudden moves up to 12 deg, 0.0509 vs 0.0535) the states are needed.
+    Each extra state costs one Toeplitz kernel and its FFTs per CG iteration.
     """
     return "states"
 

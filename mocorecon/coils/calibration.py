@@ -267,13 +267,16 @@ def _energy_outside(calib: Tensor, im_size: tuple[int, ...], mask: Tensor) -> fl
         shape = [1] * len(cal)
         shape[ax] = n
         win = win * h.reshape(shape)
-    big = torch.zeros(C, *im_size, dtype=torch.complex128, device=calib.device)
+    # complex64 (the data divided by their peak first): a fraction needs no more, and the grid is
+    # the whole solve grid (at 128^3 with 8 coils, complex128 took 2 s)
+    big = torch.zeros(C, *im_size, dtype=torch.complex64, device=calib.device)
     lo = [g // 2 - n // 2 for g, n in zip(im_size, cal)]
     peak = calib.abs().max().clamp_min(1e-300)
-    big[(slice(None), *[slice(a, a + n) for a, n in zip(lo, cal)])] = calib.to(torch.complex128) / peak * win
+    region = (slice(None), *[slice(a, a + n) for a, n in zip(lo, cal)])
+    big[region] = (calib.to(torch.complex128) / peak * win).to(big.dtype)
     dims = tuple(range(1, len(cal) + 1))
     img = torch.fft.fftshift(torch.fft.ifftn(torch.fft.ifftshift(big, dim=dims), dim=dims), dim=dims)
-    energy = (img.abs() ** 2).sum(0)
+    energy = (img.abs() ** 2).sum(0).to(torch.float64)
     total = float(energy.sum())
     return float(energy[~mask].sum()) / total if total > 0 else 1.0
 
