@@ -425,11 +425,14 @@ def _volume_label(key: tuple[int, ...], keys: list[tuple[int, ...]], s: int | No
 
 
 def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarray | None, log_data: Any,
-            X: np.ndarray, motion: Any, grid: tuple[int, ...], dv: tuple[float, ...], matrix: tuple[int, ...],
-            S0: Tensor, k_all: Tensor, acquired: Tensor, opt: ReconOptions,
+            X: np.ndarray, motion: Any, motion_cal: Any, grid: tuple[int, ...], dv: tuple[float, ...],
+            matrix: tuple[int, ...], S0: Tensor, k_all: Tensor, acquired: Tensor, opt: ReconOptions,
             progress: Callable[..., None] | None) -> tuple[np.ndarray, float, Any, dict[str, Any]]:
     """Refine the clock offset and/or cross-calibration from the first volume (3D), then
-    recompute every readout's motion with the result (see :mod:`mocorecon.refine`)."""
+    recompute every readout's motion with the result (see :mod:`mocorecon.refine`). The coil
+    maps of the refinement's model come from a first recon of that volume with the same
+    calibration data as the main recon: the calibration-only readouts (ACS lines of an
+    undersampled scan) with their motion, and the other volumes' central samples."""
     from ..refine import refine_calibration
 
     if not raw.is_3d:
@@ -437,6 +440,12 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
     counters = np.stack([raw.repetition, raw.contrast, raw.phase, raw.set], axis=1)
     rows = np.nonzero((counters == counters[0]).all(axis=1))[0]
     B = patient_to_logical_motion(S0, motion.patient[rows])
+    cal = _calibration(raw, whiten, None, 3) if raw.traj is None else None
+    if cal is not None:
+        cal = cal[:2] if motion_cal is None else \
+            (cal[0], cal[1], patient_to_logical_motion(S0, motion_cal.patient[cal[2]]))
+    others = np.nonzero(~(counters == counters[0]).all(axis=1))[0]
+    fallback = _central_samples(kspace, k_all, others, acquired, dv, matrix, cfg.calibration_size)
     # The coil model of the refinement's forward model. Measured (README, "Calibration
     # refinement"): refining X after sudden moves, one set of maps per motion state (the readouts
     # take the maps of the state nearest to their motion at the current theta) brings the image
@@ -444,8 +453,9 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
     # nod, the per-state maps bias the clock by 40 ms where one set (the dominant pose) does not.
     mode = "states" if "cross_calibration" in cfg.refine else "dominant"
     first = reconstruct_samples(torch.from_numpy(np.ascontiguousarray(kspace[rows])), k_all[rows], matrix=grid,
-                                voxel_size_mm=dv, motion=B, sample_mask=acquired[rows], whitening=whiten,
-                                recon_matrix=matrix, options=dataclasses.replace(opt, coil_mode=mode, max_iterations=1))
+                                voxel_size_mm=dv, motion=B, sample_mask=acquired[rows], calibration=cal,
+                                calibration_fallback=fallback, whitening=whiten, recon_matrix=matrix,
+                                options=dataclasses.replace(opt, coil_mode=mode, max_iterations=1))
     poses = first.state_motion.cpu().numpy() if first.coil_maps.shape[0] > 1 else None
     res = refine_calibration(kspace[rows], k_all[rows], raw.time_s[rows], log_data.times_s, log_data.poses, X,
                              cfg.clock_offset, motion.t_ref_s, S0.numpy(), first.coil_maps if poses is not None
@@ -605,8 +615,8 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
     clock_used = cfg.clock_offset
     if cfg.refine and motion is not None:
         assert log_data is not None and X is not None
-        X, clock_used, motion, refinement = _refine(cfg, raw, kspace, whiten, log_data, X, motion, grid, dv, matrix,
-                                                    S0[None], k_all, acquired, opt, progress)
+        X, clock_used, motion, refinement = _refine(cfg, raw, kspace, whiten, log_data, X, motion, motion_cal, grid,
+                                                    dv, matrix, S0[None], k_all, acquired, opt, progress)
         if motion_cal is not None:  # the calibration readouts' motion, with the refined calibration
             motion_cal = readout_motion(raw.calib_time_s, log_data.times_s, log_data.poses, X,
                                         clock_offset_s=clock_used, reference_time_s=motion.t_ref_s,
