@@ -210,70 +210,49 @@ def test_resume_rewrites_a_missing_refined_calibration(still: Path, tmp_path: Pa
 
 
 
-def test_refinement_of_an_r2_scan_with_acs_lines_moves_their_motion_too(tmp_path: Path,
-                                                                     capsys: pytest.CaptureFixture[str]) -> None:
-    """R=2 with calibration-only ACS lines: the refinement runs, and the ACS lines' motion (which
-    informs the coil maps) is recomputed with the calibration the recon uses, the same as the
-    imaging readouts'. Checked through the motion the recon reports for them."""
+def test_refinement_of_an_r2_scan_uses_its_acs_lines(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """R=2 with calibration-only ACS lines, a nodding head and the clock 60 ms off.
+
+    - The maps of the refinement's model come from the ACS lines (with their motion), as the
+      main recon's do. They predict the held-out readouts (relative residual 0.33 at the start;
+      without the ACS lines 2.7, and no direction was identifiable), and the clock moves
+      towards the truth (this scan is too small and slow for the held-out test to accept it: no
+      held-out readout moves by a tenth of a voxel).
+    - The ACS lines' motion is recomputed with the calibration the recon uses, the same as the
+      imaging readouts'. Checked through the motion the recon computes for them."""
     import mocorecon.pipeline.run as run_mod
 
     sim = simulate(tmp_path / "d", matrix=(24, 24, 12), n_coils=4, seed=2, motion="nod", acceleration=2, acs_lines=12)
     seen: list[tuple[int, float]] = []
-    real = run_mod.readout_motion
+    calls: list[tuple[int, bool]] = []
+    real_motion, real_recon = run_mod.readout_motion, run_mod.reconstruct_samples
 
-    def spy(times, *args, **kw):  # record the readouts and clock offset of every motion computation
+    def motion_spy(times, *args, **kw):  # the readouts and clock offset of every motion computation
         seen.append((len(times), float(kw["clock_offset_s"])))
-        return real(times, *args, **kw)
+        return real_motion(times, *args, **kw)
 
-    run_mod.readout_motion = spy
-    try:
-        rc = main(_recon(tmp_path / "d", tmp_path / "o.nii.gz", "--clock-offset", "12.44", "--refine",
-                         "clock_offset"))
-    finally:
-        run_mod.readout_motion = real
+    def recon_spy(*args, **kw):  # the refinement's first recon has max_iterations 1
+        calls.append((kw["options"].max_iterations, kw.get("calibration") is not None))
+        return real_recon(*args, **kw)
+
+    monkeypatch.setattr(run_mod, "readout_motion", motion_spy)
+    monkeypatch.setattr(run_mod, "reconstruct_samples", recon_spy)
+    rc = main(_recon(tmp_path / "d", tmp_path / "o.nii.gz", "--clock-offset", "12.44", "--refine", "clock_offset"))
     capsys.readouterr()
     assert rc == 0
-    used = json.loads((tmp_path / "o.json").read_text())["refinement"]["clock_offset_used_s"]
+    ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
+    assert calls[0] == (1, True) and all(has_cal for _, has_cal in calls)  # the refinement's maps: ACS lines
+    assert ref["residual"]["held_out_before"] < 0.5
+    assert len(ref["identifiable"]) == 1  # the clock
+    assert abs(ref["refined"]["clock_offset_s"] - 12.5) < 0.5 * abs(12.44 - 12.5)
+    used = ref["clock_offset_used_s"]
     raw = read_raw(sim.kspace)
     n_img, n_acs = len(raw.time_s), len(raw.calib_time_s)
     assert 0 < n_acs < n_img
     # imaging readouts and ACS lines with the given clock, then both again with the clock used
     assert [n for n, _ in seen] == [n_img, n_acs, n_img, n_acs]
     assert [c for _, c in seen] == [pytest.approx(12.44)] * 2 + [pytest.approx(used)] * 2
-
-
-def test_refinement_of_an_r2_scan_uses_its_acs_lines_for_the_maps(tmp_path: Path,
-                                                                 capsys: pytest.CaptureFixture[str]) -> None:
-    """R=2 with calibration-only ACS lines, a nodding head and the clock 60 ms off: the maps of the
-    refinement's model come from the ACS lines (with their motion), as the main recon's do. They
-    predict the held-out readouts (relative residual 0.33 at the start; without the ACS lines
-    2.7, and no direction was identifiable), and the clock moves towards the truth (this scan is
-    too small and slow for the held-out test to accept it: no held-out readout moves by a tenth
-    of a voxel)."""
-    import mocorecon.pipeline.run as run_mod
-
-    simulate(tmp_path / "d", matrix=(24, 24, 12), n_coils=4, seed=2, motion="nod", acceleration=2, acs_lines=12)
-    calls: list[tuple[int, bool]] = []
-    real = run_mod.reconstruct_samples
-
-    def spy(*args, **kw):  # the refinement's first recon has max_iterations 1
-        calls.append((kw["options"].max_iterations, kw.get("calibration") is not None))
-        return real(*args, **kw)
-
-    run_mod.reconstruct_samples = spy
-    try:
-        rc = main(_recon(tmp_path / "d", tmp_path / "o.nii.gz", "--clock-offset", "12.44", "--refine",
-                         "clock_offset"))
-    finally:
-        run_mod.reconstruct_samples = real
-    capsys.readouterr()
-    assert rc == 0
-    assert calls[0] == (1, True)  # the refinement's maps, from the ACS lines
-    assert all(has_cal for _, has_cal in calls)
-    ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
-    assert ref["residual"]["held_out_before"] < 0.5
-    assert len(ref["identifiable"]) == 1  # the clock
-    assert abs(ref["refined"]["clock_offset_s"] - 12.5) < 0.5 * abs(12.44 - 12.5)
 
 
 def test_clock_candidates_take_the_minima_and_a_plateau() -> None:
