@@ -140,7 +140,8 @@ FULL: tuple[Scenario, ...] = (
              {"refined_over_target": 1.0, "clock_error_ms": 10.0, "rejected": 0.0, "rotation_error_deg": 2.0,
               "time_ratio": 20.0},
              note="rotation of X: target 0.5 deg not met (measured 1.39 deg); time: target 5x not met (measured "
-                  "13.5x with the solve box, 10.4-12.1x before); the image and clock limits are the issue's targets"),
+                  "12.9-13.5x with the solve box, 10.4-12.1x before); the image and clock limits are the issue's "
+                  "targets"),
 )
 
 #: The quick suite (under 3 minutes; smaller grids, fewer scenarios). Its thresholds were set
