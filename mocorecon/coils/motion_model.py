@@ -154,9 +154,12 @@ def _largest_state(model: CoilModel) -> int:
 
 def central_coefficients(maps: Tensor, sizes: tuple[int, ...]) -> Tensor:
     """The central Fourier coefficients of maps (..., *N): ``sizes[a]`` frequencies per axis
-    (``-m//2 .. m - m//2 - 1``, all of them where ``N_a <= m``), by one small DFT matrix per
-    axis (memory-light: the first contraction already shrinks the largest axis).
-    Returns (..., *sizes)."""
+    (``k = -m//2 .. m - m//2 - 1`` cycles over the grid's extent, i.e. ``2 pi k / N_a``
+    rad/voxel; all of them where ``N_a <= m``), by one small DFT matrix per axis
+    (memory-light: the first contraction already shrinks the largest axis). Convention
+    ``sum_n x[n] exp(-2 pi i k n / N)`` with ``n`` from 0 (numpy's FFT): against DESIGN
+    section 3's ``n - N//2`` it differs by one phase per frequency, the same for every map,
+    so norms of differences are unchanged. Returns (..., *sizes)."""
     nd = len(sizes)
     out = maps
     for a, (n, m) in enumerate(zip(maps.shape[maps.ndim - nd:], sizes)):

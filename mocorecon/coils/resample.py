@@ -90,7 +90,7 @@ def normalize_maps(maps: Tensor, mask: Tensor | None = None) -> Tensor:
     low = torch.finfo(norm.dtype).tiny ** 0.4  # squares of coils this small could underflow
     if bool(torch.isfinite(norm).all()) and not bool(((peak > 0) & (norm < low)).any()):
         # the usual case (maps O(1), e.g. unit eigenvectors): no overflow or underflow possible
-        inv = torch.where(norm > 0, 1 / torch.where(norm > 0, norm, torch.ones_like(norm)), torch.zeros_like(norm))
+        inv = torch.where(norm > 0, norm.reciprocal(), torch.zeros_like(norm))  # (1/0 = inf, not taken)
         if mask is not None:
             inv = inv * mask.to(inv.dtype)
         return maps * inv

@@ -76,10 +76,10 @@ class SupportBox:
         return (omega * d[:, None]).sum(0)
 
 
-def support_box(support: Tensor, *, margin: int = 0) -> SupportBox | None:
-    """The solve box of a support mask (*N, bool): its bounding box, ``margin`` voxels wider,
-    each size rounded up to an FFT-friendly length and centred on the bounding box (clipped to
-    the grid). None when the mask is empty or the box keeps more than 90% of the grid."""
+def support_box(support: Tensor) -> SupportBox | None:
+    """The solve box of a support mask (*N, bool): its bounding box, each size rounded up to an
+    FFT-friendly length and centred on the bounding box (clipped to the grid). None when the
+    mask is empty or the box keeps more than 90% of the grid."""
     grid = tuple(int(n) for n in support.shape)
     if not bool(support.any()):
         return None
@@ -87,7 +87,7 @@ def support_box(support: Tensor, *, margin: int = 0) -> SupportBox | None:
     for a, n in enumerate(grid):
         other = tuple(i for i in range(len(grid)) if i != a)
         idx = torch.nonzero(support.any(dim=other) if other else support).flatten()
-        lo, hi = max(0, int(idx.min()) - margin), min(n, int(idx.max()) + 1 + margin)
+        lo, hi = int(idx.min()), int(idx.max()) + 1
         m = min(n, _smooth_size(hi - lo))
         s = min(max(0, lo - (m - (hi - lo)) // 2), n - m)
         start.append(s)
