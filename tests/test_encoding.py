@@ -128,7 +128,8 @@ def test_encoding_with_empty_motion_state() -> None:
     y = E(x)
     assert rel_err(y, _dense_encoding(maps, omega, phi, state, x)) < 1e-5
     check_adjoint(E, im_size, (2, 20), torch.complex128, 1e-5)
-    torch.testing.assert_close(E.normal(x), E.adjoint(y), rtol=1e-5, atol=1e-8)
+    # relative to the whole vector (finufft's eps is a norm-wise accuracy, not an elementwise one)
+    assert rel_err(E.normal(x), E.adjoint(y)) < 1e-5
 
 
 def test_phase_gradient_flows() -> None:

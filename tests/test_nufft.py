@@ -82,6 +82,23 @@ def test_forward_and_adjoint_match_explicit_dft(backend: str, dtype: torch.dtype
     assert rel_err(x_op, x_ref) < DFT_TOL[backend]
 
 
+@pytest.mark.skipif("finufft" not in CPU_BACKENDS, reason="finufft not installed")
+@pytest.mark.parametrize("eps", [1e-6, 1e-9])
+def test_finufft_tolerance_below_its_floor_runs_at_the_floor(eps: float) -> None:
+    """complex64 on a 64-point side: eps 1e-6 (the default) and 1e-9 are below finufft's
+    round-off floor there (about 3e-6). finufft >= 2.6 refuses such a plan; the NUFFT asks for
+    the floor instead and is as accurate as float32 allows."""
+    im_size = (64, 4, 3)
+    omega = _omega(3, 40, seed=7)
+    op = NUFFT(im_size, omega, backend="finufft", dtype=torch.complex64, eps=eps)
+    x = random_complex(im_size, torch.complex64, seed=4)
+    y_ref = dft_matrix(im_size, omega) @ x.to(torch.complex128).numpy().ravel()
+    assert rel_err(op(x), y_ref) < 1e-4
+    y = random_complex((40,), torch.complex64, seed=5)
+    x_ref = (dft_matrix(im_size, omega).conj().T @ y.to(torch.complex128).numpy()).reshape(im_size)
+    assert rel_err(op.adjoint(y), x_ref) < 1e-4
+
+
 @pytest.mark.parametrize("backend", CPU_BACKENDS)
 def test_samples_on_the_box_edge(backend: str) -> None:
     """omega = -pi and +pi exactly (the edge of the box, kept by the pipeline)."""

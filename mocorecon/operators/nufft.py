@@ -14,8 +14,10 @@ fastest one available for the device.
 
 from __future__ import annotations
 
+import importlib.metadata
 import importlib.util
 import math
+import re
 from collections.abc import Sequence
 from typing import Any
 
@@ -29,6 +31,23 @@ from .base import LinearOperator
 __all__ = ["NUFFT", "available_backends", "fast_options", "nufft_forward", "resolve_backend", "BACKENDS"]
 
 from ..options import BACKENDS
+
+#: The loosest tolerance :class:`_Plans` falls back to when finufft refuses the one asked for.
+_EPS_CEILING = 1e-3
+
+
+def _version_tuple(module: str) -> tuple[int, ...]:
+    """Installed version of a distribution as integers (``(0,)`` when absent)."""
+    try:
+        text = importlib.metadata.version(module)
+    except importlib.metadata.PackageNotFoundError:
+        return (0,)
+    return tuple(int(p) for p in re.findall(r"\d+", text)[:3])
+
+
+#: finufft before 2.6 spreads a batch of type-1 transforms one per thread (deterministic) only
+#: when asked (``spread_thread=2``); 2.6 deprecated the option (and warns when it is given).
+_FINUFFT_SPREAD_THREAD = _version_tuple("finufft") < (2, 6)
 
 
 def _has(module: str) -> bool:
@@ -100,11 +119,22 @@ class _Plans:
     def plan(self, nufft_type: int, n_trans: int) -> Any:
         key = (nufft_type, n_trans)
         if key not in self._plans:
-            p = self.lib.Plan(nufft_type, self.im_size, n_trans=n_trans, eps=self.eps,
-                              isign=-1 if nufft_type == 2 else 1,
-                              dtype="complex128" if self.dtype == torch.complex128 else "complex64",
-                              **self.plan_options(nufft_type, n_trans))
-            p.setpts(*self.points)
+            while True:
+                try:
+                    p = self.lib.Plan(nufft_type, self.im_size, n_trans=n_trans, eps=self.eps,
+                                      isign=-1 if nufft_type == 2 else 1,
+                                      dtype="complex128" if self.dtype == torch.complex128 else "complex64",
+                                      **self.plan_options(nufft_type, n_trans))
+                    p.setpts(*self.points)
+                    break
+                except RuntimeError as exc:
+                    # finufft >= 2.6 refuses a tolerance below its round-off floor (which grows
+                    # with the grid: about 2e-6 at 32 and 1e-5 at 128 points per side in
+                    # complex64; more at upsampfac 1.25); earlier versions ran at that floor
+                    # with a warning. Ask for the floor instead: the same accuracy either way.
+                    if "tolerance too small" not in str(exc) or self.eps >= _EPS_CEILING:
+                        raise
+                    self.eps = min(self.eps * 2.0, _EPS_CEILING)
             self._plans[key] = p
         return self._plans[key]
 
@@ -137,7 +167,7 @@ class _FinufftPlans(_Plans):
         if nufft_type == 1:
             if n_trans == 1:
                 opts["nthreads"] = 1
-            else:
+            elif _FINUFFT_SPREAD_THREAD:
                 opts["spread_thread"] = 2
         return opts
 
