@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 import torch
@@ -84,19 +86,30 @@ def test_forward_and_adjoint_match_explicit_dft(backend: str, dtype: torch.dtype
 
 @pytest.mark.skipif("finufft" not in CPU_BACKENDS, reason="finufft not installed")
 @pytest.mark.parametrize("eps", [1e-6, 1e-9])
-def test_finufft_tolerance_below_its_floor_runs_at_the_floor(eps: float) -> None:
+@pytest.mark.parametrize("estimate", [True, False], ids=["floor_estimated", "floor_found_by_retrying"])
+def test_finufft_tolerance_below_its_floor_runs_at_the_floor(eps: float, estimate: bool, capfd: Any,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
     """complex64 on a 64-point side: eps 1e-6 (the default) and 1e-9 are below finufft's
     round-off floor there (about 3e-6). finufft >= 2.6 refuses such a plan; the NUFFT asks for
-    the floor instead and is as accurate as float32 allows."""
+    the floor instead (estimated up front, so finufft prints nothing; or, without the estimate,
+    found by loosening the tolerance until finufft takes it) and is as accurate as float32
+    allows."""
+    import mocorecon.operators.nufft as nufft_module
+
+    if not estimate:
+        monkeypatch.setattr(nufft_module, "_F32_FLOOR_PER_MODE", 0.0)
     im_size = (64, 4, 3)
     omega = _omega(3, 40, seed=7)
-    op = NUFFT(im_size, omega, backend="finufft", dtype=torch.complex64, eps=eps)
-    x = random_complex(im_size, torch.complex64, seed=4)
-    y_ref = dft_matrix(im_size, omega) @ x.to(torch.complex128).numpy().ravel()
-    assert rel_err(op(x), y_ref) < 1e-4
-    y = random_complex((40,), torch.complex64, seed=5)
-    x_ref = (dft_matrix(im_size, omega).conj().T @ y.to(torch.complex128).numpy()).reshape(im_size)
-    assert rel_err(op.adjoint(y), x_ref) < 1e-4
+    for upsampfac in (None, 1.25):
+        op = NUFFT(im_size, omega, backend="finufft", dtype=torch.complex64, eps=eps, upsampfac=upsampfac)
+        x = random_complex(im_size, torch.complex64, seed=4)
+        y_ref = dft_matrix(im_size, omega) @ x.to(torch.complex128).numpy().ravel()
+        assert rel_err(op(x), y_ref) < 1e-4
+        y = random_complex((40,), torch.complex64, seed=5)
+        x_ref = (dft_matrix(im_size, omega).conj().T @ y.to(torch.complex128).numpy()).reshape(im_size)
+        assert rel_err(op.adjoint(y), x_ref) < 1e-4
+    if estimate:
+        assert "check_sigma" not in capfd.readouterr().err
 
 
 @pytest.mark.parametrize("backend", CPU_BACKENDS)

@@ -34,6 +34,10 @@ from ..options import BACKENDS
 
 #: The loosest tolerance :class:`_Plans` falls back to when finufft refuses the one asked for.
 _EPS_CEILING = 1e-3
+#: complex64 tolerances start at this times the norm of the grid's shape (see :class:`_Plans`).
+_F32_FLOOR_PER_MODE = 5e-8
+#: The lowest tolerance asked for at an upsampfac below 2.
+_LOW_UPSAMPFAC_FLOOR = 2.1e-5
 
 
 def _version_tuple(module: str) -> tuple[int, ...]:
@@ -108,7 +112,11 @@ class _Plans:
 
     def __init__(self, im_size: tuple[int, ...], eps: float, dtype: torch.dtype) -> None:
         self.im_size = im_size
-        self.eps = eps
+        # complex64's round-off floor (measured on finufft 2.6: 4.2e-8 times the norm of the
+        # grid's shape; 2.3e-6 at 32^3, 9.3e-6 at 128^3), with 20% room: finufft >= 2.6 refuses
+        # a tolerance below it (and says so on stderr), earlier versions ran at it with a warning
+        floor = _F32_FLOOR_PER_MODE * math.sqrt(sum(n * n for n in im_size)) if dtype == torch.complex64 else 0.0
+        self.eps = max(eps, floor)
         self.dtype = dtype
         self._plans: dict[tuple[int, int], Any] = {}
 
@@ -128,10 +136,10 @@ class _Plans:
                     p.setpts(*self.points)
                     break
                 except RuntimeError as exc:
-                    # finufft >= 2.6 refuses a tolerance below its round-off floor (which grows
-                    # with the grid: about 2e-6 at 32 and 1e-5 at 128 points per side in
-                    # complex64; more at upsampfac 1.25); earlier versions ran at that floor
-                    # with a warning. Ask for the floor instead: the same accuracy either way.
+                    # finufft >= 2.6 refuses a tolerance below what it can reach (complex64's
+                    # floor is set in __init__; a low upsampfac has its own, about 2e-5 in
+                    # 3D at 1.25); earlier versions ran at that floor with a warning. Ask for
+                    # a looser one instead: the same accuracy either way.
                     if "tolerance too small" not in str(exc) or self.eps >= _EPS_CEILING:
                         raise
                     self.eps = min(self.eps * 2.0, _EPS_CEILING)
@@ -156,6 +164,8 @@ class _FinufftPlans(_Plans):
         self.opts = {"nthreads": 1} if small else {}
         if upsampfac is not None:
             self.opts["upsampfac"] = float(upsampfac)
+            if upsampfac < 2.0:  # the kernel's own floor at a low upsampfac (finufft 2.6: 1.9e-5 in 3D at 1.25)
+                self.eps = max(self.eps, _LOW_UPSAMPFAC_FLOOR)
 
     def plan_options(self, nufft_type: int, n_trans: int) -> dict[str, Any]:
         """Deterministic spreading: finufft's multithreaded type-1 spreading adds the threads'
