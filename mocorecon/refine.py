@@ -34,9 +34,12 @@ sample positions is :func:`mocorecon.operators.nufft.nufft_forward`).
 - **Coil compression**: the data and the maps take one SVD coil transform keeping
   ``coil_energy`` (95%) of the data's energy (6 -> 4 coils on the validation case: 1.4x faster,
   the same image; 90%, 3 coils, measured to lose the clock).
-- **Identifiability**: the curvature (Gauss-Newton, by central differences of the gradient)
-  is computed at the start; only its directions that the data determine to better than
-  ``identifiable_std`` (0.5 deg / 0.5 mm / 5 ms) are refined, the others stay at their start.
+- **Identifiability**: the curvature of the projected residual (``x`` re-solved at every
+  theta: Gauss-Newton with the image's share taken out, :meth:`_Problem.reduced_curvature`;
+  the curvature at fixed ``x`` overstates it, and with it the uncertainty was understated:
+  1.4-2.6x in the standard deviations on the validation case) is computed at the start; only its directions that the
+  data determine to better than ``identifiable_std`` (0.5 deg / 0.5 mm / 5 ms) are refined,
+  the others stay at their start.
   (A translation of ``X`` enters the motion only through ``(I - R) t``; without motion nothing
   is identifiable.) The sidecar reports the directions and their uncertainty.
 - **Safeguards**: every 10th readout is held out; the refined theta is accepted only if it
@@ -228,16 +231,51 @@ class _Problem:
         row = torch.arange(len(rows))[:, None].expand(-1, mask.shape[1])[mask]
         return torch.zeros(len(rows), dtype=torch.float64).index_add_(0, row, err)
 
+    def operator(self, theta: Tensor, rows: Tensor, mask: Tensor) -> EncodingOperator:
+        """``E(theta)`` over the samples ``mask`` of ``rows`` (no gradient)."""
+        with torch.no_grad():
+            om, phi = self.positions(theta.detach(), rows, mask)
+            return EncodingOperator(self.maps, om, phi, state=self.states(theta, rows, mask), backend=self.backend,
+                                    dtype=self.dtype)
+
     def solve_x(self, theta: Tensor, rows: Tensor, mask: Tensor, x0: Tensor | None, lam_rel: float,
                 iterations: int) -> Tensor:
         with torch.no_grad():
-            om, phi = self.positions(theta.detach(), rows, mask)
-            st = self.states(theta, rows, mask)
-            op = EncodingOperator(self.maps, om, phi, state=st, backend=self.backend, dtype=self.dtype)
+            op = self.operator(theta, rows, mask)
             rhs = op.adjoint(self.y[:, rows][:, mask])
-            lam = lam_rel * om.shape[1]
+            lam = lam_rel * int(mask.sum())
             return cg(lambda v: op.normal(v) + lam * v, rhs, x0=x0, max_iterations=iterations,
                       tolerance=1e-6).x
+
+    def reduced_curvature(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int],
+                          lam_rel: float, iterations: int = 10, h: float = 0.05) -> np.ndarray:
+        """Gauss-Newton curvature (f, f) of the variable-projection residual ``min_x ||E(theta) x
+        - y||^2 / ||y||^2`` in the ``free`` parameters, at ``x`` (its minimiser at theta):
+        ``2 Re (J^H J - (E^H J)^H (E^H E + lam)^-1 E^H J) / ||y||^2``, with ``J`` the Jacobian of
+        ``E(theta) x`` (central differences, step ``h`` scaled units; the samples keep their
+        motion states). The second term is what re-solving ``x`` at every theta absorbs: the
+        curvature at fixed ``x`` (the first term alone) overstates the projected problem's
+        several times over in the directions an image shift can mimic, and Newton steps with it
+        fall that much short."""
+        with torch.no_grad():
+            st = self.states(theta, rows, mask)
+            cols = []
+            for i in free:
+                e = torch.zeros_like(theta)
+                e[i] = h
+                om_p, phi_p = self.positions(theta + e, rows, mask)
+                om_m, phi_m = self.positions(theta - e, rows, mask)
+                cols.append((self.predict(x, om_p, phi_p, st) - self.predict(x, om_m, phi_m, st)) / (2 * h))
+            J = torch.stack(cols)  # (f, C, K)
+            op = self.operator(theta, rows, mask)
+            b = op.adjoint(J)  # (f, *box)
+            lam = lam_rel * int(mask.sum())
+            w = cg(lambda v: op.normal(v) + lam * v, b, max_iterations=iterations, tolerance=1e-4, batch_ndim=1).x
+            Jf, bf, wf = (t.reshape(len(free), -1).to(torch.complex128) for t in (J, b, w))
+            H = (Jf.conj() @ Jf.T).real - (bf.conj() @ wf.T).real
+            norm = float((self.y[:, rows][:, mask].abs().to(torch.float64) ** 2).sum())
+            H = 2 * H.numpy() / norm
+        return 0.5 * (H + H.T)
 
 
 def _lowest_minima(v: np.ndarray, count: int) -> list[int]:
@@ -389,7 +427,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                             8 if factor == 1 and x_full_start is not None else 15)
         if stage == 0:  # identifiable directions, from the curvature at the start
             free = free_all
-            H = _curvature(prob, theta, x_tr, train, m_tr, free) if free else np.zeros((0, 0))
+            H = prob.reduced_curvature(theta, x_tr, train, m_tr, free, lam) if free else np.zeros((0, 0))
             sigma2 = float(prob.residual(theta, x_tr, train, m_tr)) / max(int(m_tr.sum()) * y.shape[0], 1)
             evals, evecs = np.linalg.eigh(H) if free else (np.zeros(0), np.zeros((0, 0)))
             std = np.sqrt(2 * sigma2 / np.clip(evals, 1e-300, None))
@@ -453,6 +491,11 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         outer = coarse_iterations if factor > 1 else outer_iterations
         free_idx = [i for i in range(7) if np.abs(basis[i]).max() > 0]
         # the full grid's from forward differences (half the gradients; BFGS corrects it anyway)
+        # The steps' curvature is the one at fixed x, not the projected problem's
+        # (Problem.reduced_curvature): measured on the validation case, exact variable-projection
+        # Gauss-Newton steps reach the residual's minimum in 4 steps, and on the 32^3 and 48^3
+        # grids that minimum is 3.5-4.6 deg from the true X (model error: on data made by this
+        # model they end 0.18 deg off); the shorter steps stop about 1 deg off.
         Hs = _curvature(prob, theta, x_tr, train, m_tr, free_idx, central=factor > 1)
         Bs = basis[free_idx]  # (f, k)
         Hz = Bs.T @ Hs @ Bs + 1e-9 * np.eye(Bs.shape[1])

@@ -123,6 +123,81 @@ def test_refinement_residual_gradient_matches_finite_differences() -> None:
     assert float(g.abs().min()) > 1e-3 * float(g.abs().max())  # every parameter matters here
 
 
+def test_reduced_curvature_is_the_hessian_of_the_projected_residual() -> None:
+    """The variable-projection curvature (x re-solved at every theta) against second differences
+    of the projected residual ``min_x ||E(theta) x - y||^2 + lam ||x||^2`` (over ``||y||^2``),
+    each ``x`` an exact dense solve, at noise-free data of theta = 0 (where Gauss-Newton is
+    exact). The curvature at fixed x (the first term alone) is several times too large here."""
+    from scipy.spatial.transform import Rotation
+
+    from mocorecon.refine import _curvature, _Problem
+
+    gen = torch.Generator().manual_seed(4)
+    N, C = (4, 4, 3), 2
+    ny, nz, S = 4, 3, 6
+    R = ny * nz
+    maps = torch.randn(C, *N, dtype=torch.complex128, generator=gen)
+    x_true = torch.randn(*N, dtype=torch.complex128, generator=gen)
+    dv = torch.tensor([5.0, 5.0, 6.0], dtype=torch.float64)
+    ky, kz = torch.meshgrid(torch.arange(ny) - ny // 2, torch.arange(nz) - nz // 2, indexing="ij")
+    k = torch.zeros(R, S, 3, dtype=torch.float64)
+    k[..., 0] = ((torch.arange(S) - S // 2) * 2 * math.pi / (S * dv[0]))[None]
+    k[..., 1] = (ky.reshape(-1, 1) * 2 * math.pi / (N[1] * dv[1])).expand(R, S)
+    k[..., 2] = (kz.reshape(-1, 1) * 2 * math.pi / (N[2] * dv[2])).expand(R, S)
+    k = k * 0.8  # inside the k-space box
+    times = torch.linspace(0.0, 1.1, R, dtype=torch.float64) + 100.0
+    log_t = torch.linspace(-1.0, 3.0, 41, dtype=torch.float64) + 87.5
+    poses = np.tile(np.eye(4), (41, 1, 1))
+    ang = np.linspace(0, 10, 41)
+    poses[:, :3, :3] = Rotation.from_rotvec(np.radians(ang)[:, None] * np.array([0.3, 0.8, 0.5])).as_matrix()
+    poses[:, :3, 3] = np.linspace(0, 1, 41)[:, None] * np.array([4.0, -2.0, 6.0])
+    X0 = np.eye(4)
+    X0[:3, :3] = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix()
+    X0[:3, 3] = [10.0, -5.0, 20.0]
+    y0 = torch.zeros(C, R, S, dtype=torch.complex128)
+    prob = _Problem(y0, k, times, log_t, torch.as_tensor(poses), torch.as_tensor(X0), 12.5, 100.0,
+                    torch.eye(4, dtype=torch.float64), maps, dv, "finufft", torch.complex128)
+    rows, mask = torch.arange(R), torch.ones(R, S, dtype=torch.bool)
+    grids = torch.meshgrid(*[torch.arange(n, dtype=torch.float64) - n // 2 for n in N], indexing="ij")
+    u = torch.stack([g.reshape(-1) for g in grids])  # (3, V)
+
+    def dense(theta: torch.Tensor) -> np.ndarray:
+        om, phi = prob.positions(theta, rows, mask)
+        F = torch.exp(-1j * (om.T @ u)) * torch.exp(-1j * phi)[:, None]  # (K, V)
+        return torch.cat([F * maps[c].reshape(1, -1) for c in range(C)]).numpy()  # (C K, V)
+
+    with torch.no_grad():
+        y = dense(torch.zeros(7, dtype=torch.float64)) @ x_true.reshape(-1).numpy()
+    prob.y = torch.from_numpy(y.reshape(C, R, S))
+    lam_rel = 1e-4
+    lam = lam_rel * R * S
+    norm = float(np.vdot(y, y).real)
+
+    def projected(theta: torch.Tensor) -> float:
+        with torch.no_grad():
+            E = dense(theta)
+        x = np.linalg.solve(E.conj().T @ E + lam * np.eye(E.shape[1]), E.conj().T @ y)
+        return float((np.linalg.norm(E @ x - y) ** 2 + lam * np.linalg.norm(x) ** 2) / norm)
+
+    free = [0, 1, 5]
+    zero = torch.zeros(7, dtype=torch.float64)
+    with torch.no_grad():
+        x0 = torch.from_numpy(np.linalg.solve(dense(zero).conj().T @ dense(zero) + lam * np.eye(x_true.numel()),
+                                              dense(zero).conj().T @ y).reshape(N))
+    H = prob.reduced_curvature(zero, x0, rows, mask, free, lam_rel, iterations=200)
+    h = 0.05
+    ref = np.zeros((3, 3))
+    for a, i in enumerate(free):
+        for b, j in enumerate(free):
+            ei, ej = torch.zeros(7, dtype=torch.float64), torch.zeros(7, dtype=torch.float64)
+            ei[i], ej[j] = h, h
+            ref[a, b] = (projected(ei + ej) - projected(ei - ej) - projected(ej - ei)
+                         + projected(-ei - ej)) / (4 * h * h)
+    assert np.allclose(H, ref, rtol=1e-3, atol=1e-4 * np.abs(ref).max()), (H, ref)  # measured: 1e-5 apart
+    fixed = _curvature(prob, zero, x0, rows, mask, free)
+    assert (np.diag(fixed) > 1.5 * np.diag(ref)).all()  # the fixed-x curvature is not it (2.4x here)
+
+
 @pytest.fixture(scope="module")
 def still(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("refine_still")
