@@ -34,12 +34,16 @@ sample positions is :func:`mocorecon.operators.nufft.nufft_forward`).
 - **Coil compression**: the data and the maps take one SVD coil transform keeping
   ``coil_energy`` (95%) of the data's energy (6 -> 4 coils on the validation case: 1.4x faster,
   the same image; 90%, 3 coils, measured to lose the clock).
-- **Identifiability**: the curvature of the projected residual (``x`` re-solved at every
-  theta: Gauss-Newton with the image's share taken out, :meth:`_Problem.reduced_curvature`;
-  the curvature at fixed ``x`` overstates it, and with it the uncertainty was understated:
-  1.4-2.6x in the standard deviations on the validation case) is computed at the start; only its directions that the
-  data determine to better than ``identifiable_std`` (0.5 deg / 0.5 mm / 5 ms) are refined,
-  the others stay at their start.
+- **Identifiability**: the curvature (Gauss-Newton, by central differences of the gradient)
+  is computed at the start; only its directions that the data determine to better than
+  ``identifiable_std`` (0.5 deg / 0.5 mm / 5 ms) are refined, the others stay at their start.
+  That curvature is at fixed ``x``; the projected residual's (``x`` re-solved at every theta,
+  :meth:`_Problem.reduced_curvature`) is lower, so each direction's uncertainty with ``x``
+  free is larger (2.1-7.6x on the validation cases at 32^3 and 48^3): the sidecar reports both
+  (``std_units``, ``std_projected_units``). Selecting by the projected one was measured to
+  drop the clock of a nod (clock alone, 60 ms off, recovered within 10 ms with the fixed-x
+  selection) and, at 48^3, to send the first coarse step from the scan's best clock into the
+  next basin (-120 to -208 ms for a true -100 ms).
   (A translation of ``X`` enters the motion only through ``(I - R) t``; without motion nothing
   is identifiable.) The sidecar reports the directions and their uncertainty.
 - **Safeguards**: every 10th readout is held out; the refined theta is accepted only if it
@@ -114,7 +118,11 @@ class RefinementResult:
         ``translation_mm``.
     identifiable : list of dict
         Each refined direction (a unit vector over the 7 parameters, in units of 10 ms, deg,
-        mm), its curvature and its standard deviation in those units.
+        mm), its curvature and its standard deviation in those units: ``std_units`` at fixed
+        ``x``, ``std_projected_units`` with ``x`` free (the larger, honest one).
+    clock_search : dict
+        The clock scan (empty when the clock is not refined): ``best_correction_s`` (where
+        the local steps start), ``candidates_s`` (judged on the full grid) and ``step_s``.
     residual : dict
         Held-out relative residual before and after; training residual history.
     timings_s : dict
@@ -127,13 +135,15 @@ class RefinementResult:
     refined: dict[str, Any]
     delta: dict[str, Any]
     identifiable: list[dict[str, Any]] = field(default_factory=list)
+    clock_search: dict[str, Any] = field(default_factory=dict)
     residual: dict[str, Any] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (for the sidecar)."""
         return {"accepted": self.accepted, "initial": self.initial, "refined": self.refined, "delta": self.delta,
-                "identifiable": self.identifiable, "residual": self.residual, "timings_s": self.timings_s,
+                "identifiable": self.identifiable, "clock_search": self.clock_search, "residual": self.residual,
+                "timings_s": self.timings_s,
                 "cross_calibration_used": self.cross_calibration.tolist(),
                 "clock_offset_used_s": self.clock_offset_s}
 
@@ -402,6 +412,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         t_mark[0] = now
 
     identifiable: list[dict[str, Any]] = []
+    clock_search: dict[str, Any] = {}
     basis = None
     times_t = torch.as_tensor(readout_times_s, dtype=f64)
     log_t = torch.as_tensor(log_times_s, dtype=f64)
@@ -427,16 +438,21 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                             8 if factor == 1 and x_full_start is not None else 15)
         if stage == 0:  # identifiable directions, from the curvature at the start
             free = free_all
-            H = prob.reduced_curvature(theta, x_tr, train, m_tr, free, lam) if free else np.zeros((0, 0))
+            H = _curvature(prob, theta, x_tr, train, m_tr, free) if free else np.zeros((0, 0))
             sigma2 = float(prob.residual(theta, x_tr, train, m_tr)) / max(int(m_tr.sum()) * y.shape[0], 1)
             evals, evecs = np.linalg.eigh(H) if free else (np.zeros(0), np.zeros((0, 0)))
             std = np.sqrt(2 * sigma2 / np.clip(evals, 1e-300, None))
             keep = std < identifiable_std
+            # the uncertainty along each refined direction with x free (the projected problem's
+            # curvature, below the fixed-x one that selects the directions and sets the steps)
+            Hp = prob.reduced_curvature(theta, x_tr, train, m_tr, free, lam) if keep.any() else np.zeros((0, 0))
             basis = np.zeros((7, int(keep.sum())))
             for j, i in enumerate(np.nonzero(keep)[0]):
                 basis[free, j] = evecs[:, i]
+                c_proj = float(evecs[:, i] @ Hp @ evecs[:, i])
                 identifiable.append({"direction": dict(zip(_NAMES, np.round(basis[:, j], 4).tolist())),
-                                     "curvature": float(evals[i]), "std_units": float(std[i])})
+                                     "curvature": float(evals[i]), "std_units": float(std[i]),
+                                     "std_projected_units": float(np.sqrt(2 * sigma2 / max(c_proj, 1e-300)))})
             if progress is not None:
                 progress(f"refine: {int(keep.sum())} of {len(free)} directions identifiable")
         assert basis is not None
@@ -480,6 +496,9 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             x_full_start = best[2]
             theta = theta.clone()
             theta[0] = best[1]
+            clock_search = {"best_correction_s": best[1] * _SCALE[0],
+                            "candidates_s": [float(cs[i]) * _SCALE[0] for i in minima],
+                            "step_s": clock_search_step_s}
             x_tr = prob.solve_x(theta, train, m_tr, x_tr, lam, 10)
             if progress is not None:
                 progress(f"refine: clock search: best correction {best[1] * _SCALE[0] * 1e3:+.1f} ms "
@@ -584,6 +603,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         delta={"clock_s": float(th[0]), "rotation_deg": np.degrees(th[1:4]).tolist(),
                "translation_mm": th[4:].tolist()},
         identifiable=identifiable,
+        clock_search=clock_search,
         residual={"held_out_before": before, "held_out_after": after, "held_out_z": z,
                   "held_out_readouts": int(len(hold)), "held_out_readouts_tested": int(len(d)),
                   "training_history": history,

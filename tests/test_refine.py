@@ -259,7 +259,12 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     assert ref["initial"]["clock_offset_s"] == pytest.approx(12.44)
     assert {"held_out_before", "held_out_after", "held_out_z", "reason"} <= set(ref["residual"])
     assert len(ref["identifiable"]) == 1  # the clock
+    # with x free (re-solved for every clock) the clock is less certain than at fixed x
+    assert ref["identifiable"][0]["std_projected_units"] > ref["identifiable"][0]["std_units"]
     assert ref["refined"]["clock_offset_s"] == pytest.approx(12.5, abs=0.01)  # the truth
+    scan = ref["clock_search"]  # the clock scan: its best candidate, where the local steps start
+    assert scan["step_s"] == pytest.approx(0.02) and scan["best_correction_s"] in scan["candidates_s"]
+    assert abs(scan["best_correction_s"] - 0.06) <= 0.02 + 1e-9  # the truth: 60 ms
     assert ref["delta"]["rotation_deg"] == [0.0, 0.0, 0.0]  # not refined: left at the start
     used = ref["refined"]["clock_offset_s"] if ref["accepted"] else 12.44
     assert ref["clock_offset_used_s"] == pytest.approx(used)
