@@ -509,12 +509,13 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         # problem's), with a backtracking line search.
         outer = coarse_iterations if factor > 1 else outer_iterations
         free_idx = [i for i in range(7) if np.abs(basis[i]).max() > 0]
-        # the full grid's from forward differences (half the gradients; BFGS corrects it anyway)
         # The steps' curvature is the one at fixed x, not the projected problem's
-        # (Problem.reduced_curvature): measured on the validation case, exact variable-projection
+        # (_Problem.reduced_curvature): measured on the validation case, exact variable-projection
         # Gauss-Newton steps reach the residual's minimum in 4 steps, and on the 32^3 and 48^3
         # grids that minimum is 3.5-4.6 deg from the true X (model error: on data made by this
-        # model they end 0.18 deg off); the shorter steps stop about 1 deg off.
+        # model they end 0.18 deg off); these shorter steps stop about 1 deg off (README,
+        # "Where the bias comes from"). The full grid's by forward differences (half the
+        # gradients; BFGS corrects it anyway).
         Hs = _curvature(prob, theta, x_tr, train, m_tr, free_idx, central=factor > 1)
         Bs = basis[free_idx]  # (f, k)
         Hz = Bs.T @ Hs @ Bs + 1e-9 * np.eye(Bs.shape[1])
