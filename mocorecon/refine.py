@@ -71,7 +71,7 @@ from .coils.compression import svd_compression
 from .coils.resample import upsample_centered
 from .geometry.rotations import axis_angle_to_matrix
 from .kspace.augmented import augment_kspace
-from .motion.interpolation import interpolate_poses
+from .motion.interpolation import PoseLog
 from .motion.states import pose_features
 from .operators.encoding import EncodingOperator
 from .operators.nufft import nufft_forward, resolve_backend
@@ -159,11 +159,11 @@ def _rigid(theta: Tensor) -> Tensor:
 class _Problem:
     """The data-consistency residual of one volume as a function of theta and x."""
 
-    def __init__(self, y: Tensor, k_nom: Tensor, times: Tensor, log_t: Tensor, log_P: Tensor, X0: Tensor,
+    def __init__(self, y: Tensor, k_nom: Tensor, times: Tensor, log: PoseLog, X0: Tensor,
                  clock0: float, t_ref: float, S0: Tensor, maps: Tensor, dv: Tensor, backend: str,
                  dtype: torch.dtype, state_poses: Tensor | None = None) -> None:
         self.y, self.k_nom, self.times = y, k_nom, times  # (C, R, S), (R, S, 3), (R,)
-        self.log_t, self.log_P, self.X0 = log_t, log_P, X0
+        self.log, self.X0 = log, X0
         self.clock0, self.t_ref = clock0, t_ref
         self.S0, self.S0_inv = S0, torch.linalg.inv(S0)
         if maps.ndim == k_nom.shape[-1] + 1:
@@ -211,7 +211,7 @@ class _Problem:
         th = theta * torch.as_tensor(_SCALE)
         shift = self.clock0 + th[0]
         query = torch.cat([(self.t_ref - shift).reshape(1), self.times - shift])
-        P = interpolate_poses(self.log_t, self.log_P, query, out_of_range="clamp")
+        P = self.log.at(query)
         A_dev = P[1:] @ torch.linalg.inv(P[0])[None]
         X = _rigid(th) @ self.X0
         A = X[None] @ A_dev @ torch.linalg.inv(X)[None]
@@ -415,11 +415,11 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     clock_search: dict[str, Any] = {}
     basis = None
     times_t = torch.as_tensor(readout_times_s, dtype=f64)
-    log_t = torch.as_tensor(log_times_s, dtype=f64)
-    log_P = torch.as_tensor(np.asarray(log_poses), dtype=f64)
+    # the log prepared once: the clock's interpolation runs hundreds of times
+    log = PoseLog(torch.as_tensor(log_times_s, dtype=f64), torch.as_tensor(np.asarray(log_poses), dtype=f64))
 
     def problem(maps: Tensor, dv: Tensor) -> _Problem:
-        return _Problem(y, k_nom, times_t, log_t, log_P, X0, float(clock_offset_s), float(reference_time_s), S0,
+        return _Problem(y, k_nom, times_t, log, X0, float(clock_offset_s), float(reference_time_s), S0,
                         maps, dv, backend, torch.complex64, poses_t)
 
     full = problem(maps_full, dv_full)  # the full grid: clock candidates and the held-out check

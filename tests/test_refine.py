@@ -15,6 +15,7 @@ from safety_helpers import one_line_error
 
 from mocorecon.cli.main import main
 from mocorecon.io.detect import read_raw
+from mocorecon.motion.interpolation import PoseLog
 from mocorecon.operators.nufft import nufft_forward
 from mocorecon.sim.simulate import simulate
 
@@ -100,7 +101,7 @@ def test_refinement_residual_gradient_matches_finite_differences() -> None:
     X0[:3, :3] = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix()
     X0[:3, 3] = [10.0, -5.0, 20.0]
     y = torch.zeros(C, R, S, dtype=torch.complex64)
-    prob = _Problem(y, k, times, log_t, torch.as_tensor(poses), torch.as_tensor(X0), 12.5, 100.0,
+    prob = _Problem(y, k, times, PoseLog(log_t, torch.as_tensor(poses)), torch.as_tensor(X0), 12.5, 100.0,
                     torch.eye(4, dtype=torch.float64), maps, dv, "finufft", torch.complex64)
     rows = torch.arange(R)
     mask = torch.ones(R, S, dtype=torch.bool)
@@ -155,7 +156,7 @@ def test_reduced_curvature_is_the_hessian_of_the_projected_residual() -> None:
     X0[:3, :3] = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix()
     X0[:3, 3] = [10.0, -5.0, 20.0]
     y0 = torch.zeros(C, R, S, dtype=torch.complex128)
-    prob = _Problem(y0, k, times, log_t, torch.as_tensor(poses), torch.as_tensor(X0), 12.5, 100.0,
+    prob = _Problem(y0, k, times, PoseLog(log_t, torch.as_tensor(poses)), torch.as_tensor(X0), 12.5, 100.0,
                     torch.eye(4, dtype=torch.float64), maps, dv, "finufft", torch.complex128)
     rows, mask = torch.arange(R), torch.ones(R, S, dtype=torch.bool)
     grids = torch.meshgrid(*[torch.arange(n, dtype=torch.float64) - n // 2 for n in N], indexing="ij")

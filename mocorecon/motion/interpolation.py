@@ -15,7 +15,7 @@ from ..errors import InputError
 from ..geometry.rotations import matrix_to_quaternion, quaternion_to_matrix
 from ..geometry.transforms import Transform
 
-__all__ = ["interpolate_poses", "slerp"]
+__all__ = ["interpolate_poses", "slerp", "PoseLog"]
 
 
 def slerp(q0: Tensor, q1: Tensor, w: Tensor) -> Tensor:
@@ -45,6 +45,42 @@ def slerp(q0: Tensor, q1: Tensor, w: Tensor) -> Tensor:
     b = torch.where(near, w, torch.sin(w * theta) / safe)
     q = a * q0 + b * q1
     return q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+
+
+class PoseLog:
+    """A tracking log prepared once for many interpolations (quaternions and translations
+    precomputed; times and poses checked as in :func:`interpolate_poses`), for callers that
+    query the same log over and over, such as the calibration refinement's clock.
+
+    Parameters
+    ----------
+    times : Tensor, shape (N,)
+        float64 seconds, strictly increasing.
+    poses : Tensor, shape (N, 4, 4)
+        Rigid poses at ``times``.
+    """
+
+    def __init__(self, times: Any, poses: Tensor, *, _validated: bool = False) -> None:
+        if not _validated:
+            interpolate_poses(times, poses, torch.as_tensor(times, dtype=torch.float64)[:1])  # the checks
+        self.times = torch.as_tensor(times, dtype=torch.float64, device=poses.device).contiguous()
+        self.poses = poses
+        self.q = matrix_to_quaternion(poses[:, :3, :3])
+        self.d = poses[:, :3, 3]
+
+    def at(self, query_times: Tensor) -> Tensor:
+        """Poses (M, 4, 4) at ``query_times`` (M,) float64 s, clamped to the end poses outside
+        the log (differentiable in the query times and the poses)."""
+        t = self.times
+        tq = query_times.reshape(-1).clamp(t[0], t[-1])
+        if t.numel() == 1:
+            return self.poses.expand(tq.numel(), 4, 4).clone()
+        idx = torch.searchsorted(t, tq.detach(), right=True).clamp(1, t.numel() - 1)
+        t0, t1 = t[idx - 1], t[idx]
+        w = ((tq - t0) / (t1 - t0)).to(self.poses.dtype)
+        q_i = slerp(self.q[idx - 1], self.q[idx], w)
+        d_i = self.d[idx - 1] + w[:, None] * (self.d[idx] - self.d[idx - 1])
+        return Transform.from_rotation_translation(quaternion_to_matrix(q_i), d_i).matrix
 
 
 def interpolate_poses(
@@ -104,18 +140,7 @@ def interpolate_poses(
             f"[{lo.item():.6f}, {hi.item():.6f}] s (first: {bad[0].item():.6f} s); "
             "use clamping to extrapolate with the end poses"
         )
-    tq_c = tq.clamp(lo, hi)
-    if t.numel() == 1:
-        out = P.matrix.expand(tq.numel(), 4, 4).clone()
-    else:
-        idx = torch.searchsorted(t, tq_c, right=True).clamp(1, t.numel() - 1)
-        t0, t1 = t[idx - 1], t[idx]
-        w = ((tq_c - t0) / (t1 - t0)).to(P.dtype)
-        q = matrix_to_quaternion(P.rotation)
-        q_i = slerp(q[idx - 1], q[idx], w)
-        d = P.translation
-        d_i = d[idx - 1] + w[:, None] * (d[idx] - d[idx - 1])
-        out = Transform.from_rotation_translation(quaternion_to_matrix(q_i), d_i).matrix
+    out = PoseLog(t, P.matrix, _validated=True).at(tq)
     if scalar_query:
         out = out[0]
     return Transform(out, _validate=False) if isinstance(poses, Transform) else out
