@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from mocorecon import Transform, interpolate_poses
 from mocorecon.errors import InputError
+from mocorecon.motion.interpolation import PoseLog
 
 
 def _poses(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, Transform]:
@@ -85,3 +86,21 @@ def test_float64_time_precision() -> None:
     P = Transform.from_translation(torch.tensor([[0.0, 0, 0], [2.0, 0, 0]], dtype=torch.float64))
     out = interpolate_poses(times, P, [86_400.0005])
     np.testing.assert_allclose(out.translation.numpy(), [[0.5, 0, 0]], atol=1e-9)
+
+
+def test_pose_log_matches_scipy_clamps_checks_and_is_differentiable_in_time() -> None:
+    times, t, P = _poses(8, 11)
+    log = PoseLog(torch.from_numpy(times), P.matrix)
+    query = np.concatenate([[times[0] - 3.0], np.linspace(times[0], times[-1], 40), [times[-1] + 3.0]])
+    out = log.at(torch.from_numpy(query)).numpy()
+    inside = np.clip(query, times[0], times[-1])  # clamped to the end poses outside the log
+    ref_rot = Slerp(times, Rotation.from_matrix(P.rotation.numpy()))(inside).as_matrix()
+    np.testing.assert_allclose(out[:, :3, :3], ref_rot, atol=1e-9)
+    ref_t = np.stack([np.interp(inside, times, t[:, i]) for i in range(3)], -1)
+    np.testing.assert_allclose(out[:, :3, 3], ref_t, atol=1e-9)
+    # d(translation)/d(time) inside a segment is the segment's velocity
+    tq = torch.tensor([0.5 * (times[2] + times[3])], dtype=torch.float64, requires_grad=True)
+    log.at(tq)[0, 0, 3].backward()
+    np.testing.assert_allclose(tq.grad.item(), (t[3, 0] - t[2, 0]) / (times[3] - times[2]), rtol=1e-9)
+    with pytest.raises(InputError, match="unsorted"):
+        PoseLog(torch.tensor([0.0, 2.0, 1.0, 3.0], dtype=torch.float64), P.matrix[:4])
