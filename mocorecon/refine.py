@@ -95,6 +95,11 @@ _SCAN_ITERATIONS = 6
 _TRIAL_ITERATIONS = 4
 #: CG iterations of each of the held-out check's two fits of x (from zero).
 _HELD_OUT_ITERATIONS = 12
+#: finufft tolerance of the model's predictions (the residual, its gradient and curvature):
+#: measured on the validation case, 1e-4 instead of 1e-6 (complex64's floor, about 3e-6 here)
+#: makes the refinement 11% faster (three paired runs: 9.2 against 10.4 s) and moves X by
+#: 0.004 deg; the residual (about 1e-2 relative) is far above that error.
+_PREDICT_EPS = 1e-4
 _NAMES = ("clock_offset_s", "rotation_x_rad", "rotation_y_rad", "rotation_z_rad",
           "translation_x_mm", "translation_y_mm", "translation_z_mm")
 
@@ -193,7 +198,7 @@ class _Problem:
         """``E(theta) x`` (C, K) at the positions and phases of :meth:`positions`, each readout
         with its motion state's maps (one NUFFT per state)."""
         if self.maps.shape[0] == 1:
-            pred = nufft_forward(self.maps[0] * x, om, backend=self.backend)
+            pred = nufft_forward(self.maps[0] * x, om, backend=self.backend, eps=_PREDICT_EPS)
         else:
             order = torch.argsort(st, stable=True)
             counts = torch.bincount(st, minlength=self.maps.shape[0]).tolist()
@@ -201,7 +206,7 @@ class _Problem:
             for s, c in enumerate(counts):
                 if c:
                     parts.append(nufft_forward(self.maps[s] * x, om[:, order[start:start + c]].contiguous(),
-                                               backend=self.backend))
+                                               backend=self.backend, eps=_PREDICT_EPS))
                 start += c
             pred = torch.cat(parts, dim=1)[:, torch.argsort(order)]
         return pred * torch.polar(torch.ones_like(phi), -phi).to(pred.dtype)
