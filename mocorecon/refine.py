@@ -58,6 +58,7 @@ sample positions is :func:`mocorecon.operators.nufft.nufft_forward`).
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, field
@@ -184,6 +185,16 @@ class _Problem:
         self.state_features = None if state_poses is None else pose_features(state_poses.to(torch.float64), 60.0)
         self.backend, self.dtype = backend, dtype
         self.im_size = tuple(maps.shape[2:])
+
+    def one_state(self, theta: Tensor, rows: Tensor, mask: Tensor) -> _Problem:
+        """The same problem with one set of maps for every readout (those of the state most of the
+        samples ``mask`` of ``rows`` take at theta), on the same box: 1/n_states of the FFTs."""
+        if self.maps.shape[0] == 1:
+            return self
+        dominant = int(torch.bincount(self.states(theta, rows, mask), minlength=self.maps.shape[0]).argmax())
+        out = copy.copy(self)
+        out.maps, out.state_features = self.maps[dominant:dominant + 1], None
+        return out
 
     def states(self, theta: Tensor, rows: Tensor, mask: Tensor) -> Tensor:
         """Motion state (index into ``maps``) of every sample ``mask`` of ``rows`` at theta."""
@@ -490,12 +501,17 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             # each judged after 5 CG iterations from zero (measured: the same ranking as after 12;
             # the candidates differ by several times what more iterations change)
             best: tuple[float, float, Tensor | None] = (math.inf, 0.0, None)
+            # judged with one set of maps (1/n_states of the FFTs). Measured: the same choice at
+            # 32^3 and 48^3, and the clock search 35 -> 18 s at 64^3 (6 candidates). The scan itself
+            # needs the per-state maps: with one set, the 48^3 scan's deepest minimum is at -400 ms
+            # (true: -100) and the refinement is rejected.
+            judge = full.one_state(theta, train, inside_f[train])
             for i in minima:
                 th = theta.clone()
                 th[0] = float(cs[i])
-                x_f = full.solve_x(th, train, inside_f[train], None, lam, 5)
+                x_f = judge.solve_x(th, train, inside_f[train], None, lam, 5)
                 with torch.no_grad():
-                    val = float(full.residual(th, x_f, train, inside_f[train]))
+                    val = float(judge.residual(th, x_f, train, inside_f[train]))
                 if val < best[0]:
                     best = (val, float(cs[i]), x_f)
             x_full_start = best[2]
@@ -503,7 +519,9 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             theta[0] = best[1]
             clock_search = {"best_correction_s": best[1] * _SCALE[0],
                             "candidates_s": [float(cs[i]) * _SCALE[0] for i in minima],
-                            "step_s": clock_search_step_s}
+                            "step_s": clock_search_step_s,
+                            "scan_corrections_s": [float(c) * _SCALE[0] for c in cs],
+                            "scan_residuals": [float(r) for r in v]}
             x_tr = prob.solve_x(theta, train, m_tr, x_tr, lam, 10)
             if progress is not None:
                 progress(f"refine: clock search: best correction {best[1] * _SCALE[0] * 1e3:+.1f} ms "

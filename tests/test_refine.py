@@ -266,6 +266,10 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     scan = ref["clock_search"]  # the clock scan: its best candidate, where the local steps start
     assert scan["step_s"] == pytest.approx(0.02) and scan["best_correction_s"] in scan["candidates_s"]
     assert abs(scan["best_correction_s"] - 0.06) <= 0.02 + 1e-9  # the truth: 60 ms
+    # the scan's curve: every candidate is one of its points, the scan's lowest among them
+    curve = dict(zip(scan["scan_corrections_s"], scan["scan_residuals"]))
+    assert len(curve) == len(scan["scan_residuals"]) > 20 and set(scan["candidates_s"]) <= set(curve)
+    assert min(curve, key=curve.get) in scan["candidates_s"]
     assert ref["delta"]["rotation_deg"] == [0.0, 0.0, 0.0]  # not refined: left at the start
     used = ref["refined"]["clock_offset_s"] if ref["accepted"] else 12.44
     assert ref["clock_offset_used_s"] == pytest.approx(used)
@@ -346,3 +350,41 @@ def test_clock_candidates_take_the_minima_and_a_plateau() -> None:
     got = clock_candidates(flat)
     assert len(set(got)) == len(got) and set(got) <= set(range(2, 9))
     assert {2, 8} <= set(got) and len(got) >= 5  # the plateau's ends and points between them
+
+
+def test_one_state_gives_every_readout_the_dominant_states_maps() -> None:
+    """The clock candidates' cheaper model: one set of maps, that of the state most readouts
+    take, for all of them, on the same box; the problem it came from is left as it was."""
+    from scipy.spatial.transform import Rotation
+
+    from mocorecon.motion.states import pose_features
+    from mocorecon.refine import _Problem
+
+    gen = torch.Generator().manual_seed(5)
+    C, N = 2, (8, 8, 6)
+    R, S = N[1] * N[2], N[0]
+    maps = torch.randn(2, C, *N, dtype=torch.complex128, generator=gen)
+    dv = torch.tensor([5.0, 5.0, 6.0], dtype=torch.float64)
+    k = (torch.rand(R, S, 3, dtype=torch.float64, generator=gen) - 0.5) * 2 * math.pi / dv * 0.8
+    times = torch.linspace(0.0, 1.0, R, dtype=torch.float64) + 100.0
+    log_t = torch.tensor([80.0, 87.5 + 0.7, 87.5 + 0.75, 95.0], dtype=torch.float64)  # a move 70% in
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    poses[2:, :3, :3] = Rotation.from_rotvec(np.radians(8.0) * np.array([0.0, 0.6, 0.8])).as_matrix()
+    poses[2:, :3, 3] = [3.0, 0.0, -2.0]
+    prob = _Problem(torch.zeros(C, R, S, dtype=torch.complex128), k, times, PoseLog(log_t, torch.as_tensor(poses)),
+                    torch.eye(4, dtype=torch.float64), 12.5, 100.0, torch.eye(4, dtype=torch.float64), maps, dv,
+                    "finufft", torch.complex128)
+    zero = torch.zeros(7, dtype=torch.float64)
+    motion = prob.motion(zero)
+    # the moved state first: the dominant one (70% of the readouts) is index 1
+    prob.state_features = pose_features(torch.stack([motion[-1], motion[0]]), 60.0)
+    rows, mask = torch.arange(R), torch.ones(R, S, dtype=torch.bool)
+    st = prob.states(zero, rows, mask)
+    assert 0.6 < float((st == 1).double().mean()) < 0.8
+    one = prob.one_state(zero, rows, mask)
+    assert one.maps.shape[0] == 1 and torch.equal(one.maps[0], prob.maps[1]) and one.box is prob.box
+    assert (one.states(zero, rows, mask) == 0).all() and prob.maps.shape[0] == 2  # the original unchanged
+    x = torch.randn(*N, dtype=torch.complex128, generator=gen)
+    om, phi = prob.positions(zero, rows, mask)
+    np.testing.assert_allclose(one.predict(x, om, phi, torch.zeros_like(st)).numpy(),
+                               prob.predict(x, om, phi, torch.ones_like(st)).numpy(), rtol=1e-12)
