@@ -273,34 +273,51 @@ class _Problem:
             return cg(lambda v: op.normal(v) + lam * v, rhs, x0=x0, max_iterations=iterations,
                       tolerance=1e-6).x
 
-    def reduced_curvature(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int],
-                          lam_rel: float, iterations: int = 10, h: float = 0.05) -> np.ndarray:
-        """Gauss-Newton curvature (f, f) of the variable-projection residual ``min_x ||E(theta) x
-        - y||^2 / ||y||^2`` in the ``free`` parameters, at ``x`` (its minimiser at theta):
-        ``2 Re (J^H J - (E^H J)^H (E^H E + lam)^-1 E^H J) / ||y||^2``, with ``J`` the Jacobian of
-        ``E(theta) x`` (central differences, step ``h`` scaled units; the samples keep their
-        motion states). The second term is what re-solving ``x`` at every theta absorbs: the
-        curvature at fixed ``x`` (the first term alone) overstates the projected problem's
-        several times over in the directions an image shift can mimic, and Newton steps with it
-        fall that much short."""
+    def jacobian(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int], h: float = 0.05,
+                 central: bool = True) -> Tensor:
+        """``d E(theta) x / d theta`` (f, C, K) in the ``free`` parameters at fixed ``x``, by central
+        (or forward) differences, step ``h`` scaled units; the samples keep their motion states.
+        One NUFFT per parameter and side, where a gradient of the residual costs four."""
         with torch.no_grad():
             st = self.states(theta, rows, mask)
+            p0 = None if central else self.predict(x, *self.positions(theta, rows, mask), st)
             cols = []
             for i in free:
                 e = torch.zeros_like(theta)
                 e[i] = h
-                om_p, phi_p = self.positions(theta + e, rows, mask)
-                om_m, phi_m = self.positions(theta - e, rows, mask)
-                cols.append((self.predict(x, om_p, phi_p, st) - self.predict(x, om_m, phi_m, st)) / (2 * h))
-            J = torch.stack(cols)  # (f, C, K)
+                plus = self.predict(x, *self.positions(theta + e, rows, mask), st)
+                cols.append((plus - self.predict(x, *self.positions(theta - e, rows, mask), st)) / (2 * h)
+                            if p0 is None else (plus - p0) / h)
+            return torch.stack(cols)
+
+    def gauss_newton(self, J: Tensor, rows: Tensor, mask: Tensor) -> np.ndarray:
+        """Gauss-Newton curvature (f, f) of the residual ``||E(theta) x - y||^2 / ||y||^2`` at fixed
+        ``x``: ``2 Re J^H J / ||y||^2``, ``J`` from :meth:`jacobian`."""
+        Jf = J.reshape(J.shape[0], -1).to(torch.complex128)
+        norm = float((self.y[:, rows][:, mask].abs().to(torch.float64) ** 2).sum())
+        H = 2 * (Jf.conj() @ Jf.T).real.numpy() / norm
+        return 0.5 * (H + H.T)
+
+    def reduced_curvature(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int],
+                          lam_rel: float, iterations: int = 10, h: float = 0.05,
+                          J: Tensor | None = None) -> np.ndarray:
+        """Gauss-Newton curvature (f, f) of the variable-projection residual ``min_x ||E(theta) x
+        - y||^2 / ||y||^2`` in the ``free`` parameters, at ``x`` (its minimiser at theta):
+        ``2 Re (J^H J - (E^H J)^H (E^H E + lam)^-1 E^H J) / ||y||^2``, with ``J`` the Jacobian of
+        ``E(theta) x`` (:meth:`jacobian`, central differences, unless given). The second term is
+        what re-solving ``x`` at every theta absorbs: the curvature at fixed ``x`` (the first
+        term alone, :meth:`gauss_newton`) overstates the projected problem's several times over
+        in the directions an image shift can mimic, and Newton steps with it fall that much
+        short."""
+        with torch.no_grad():
+            J = self.jacobian(theta, x, rows, mask, free, h) if J is None else J  # (f, C, K)
             op = self.operator(theta, rows, mask)
             b = op.adjoint(J)  # (f, *box)
             lam = lam_rel * int(mask.sum())
             w = cg(lambda v: op.normal(v) + lam * v, b, max_iterations=iterations, tolerance=1e-4, batch_ndim=1).x
-            Jf, bf, wf = (t.reshape(len(free), -1).to(torch.complex128) for t in (J, b, w))
-            H = (Jf.conj() @ Jf.T).real - (bf.conj() @ wf.T).real
+            bf, wf = (t.reshape(len(free), -1).to(torch.complex128) for t in (b, w))
             norm = float((self.y[:, rows][:, mask].abs().to(torch.float64) ** 2).sum())
-            H = 2 * H.numpy() / norm
+            H = self.gauss_newton(J, rows, mask) - 2 * (bf.conj() @ wf.T).real.numpy() / norm
         return 0.5 * (H + H.T)
 
 
@@ -309,6 +326,21 @@ def _lowest_minima(v: np.ndarray, count: int) -> list[int]:
     n = len(v)
     minima = [i for i in range(n) if v[i] <= v[max(i - 1, 0)] and v[i] <= v[min(i + 1, n - 1)]]
     return sorted(minima, key=lambda i: v[i])[:count]
+
+
+def scan_vertex(c: np.ndarray, v: np.ndarray, i: int) -> float:
+    """The minimum of the scan between its points: the vertex of the parabola through point
+    ``i`` (a local minimum of the residuals ``v`` at clocks ``c``, increasing) and its two
+    neighbours, kept between them; ``c[i]`` at an end of the scan or where the three do not
+    curve up."""
+    if i <= 0 or i >= len(v) - 1:
+        return float(c[i])
+    (x0, x1, x2), (f0, f1, f2) = c[i - 1:i + 2], v[i - 1:i + 2]
+    den = (x1 - x0) * (f1 - f2) - (x1 - x2) * (f1 - f0)
+    if not (f0 >= f1 <= f2) or den >= 0:  # den < 0 exactly when the parabola curves up
+        return float(c[i])
+    num = (x1 - x0) ** 2 * (f1 - f2) - (x1 - x2) ** 2 * (f1 - f0)
+    return float(np.clip(x1 - 0.5 * num / den, x0, x2))
 
 
 def clock_candidates(values: np.ndarray, best: int = 3, plateau: int = 5) -> list[int]:
@@ -322,24 +354,6 @@ def clock_candidates(values: np.ndarray, best: int = 3, plateau: int = 5) -> lis
     flat = np.nonzero(v <= v.min() * (1 + _PLATEAU))[0]
     picks = flat[np.unique(np.linspace(0, len(flat) - 1, min(len(flat), plateau)).round().astype(int))]
     return out + [int(i) for i in picks if int(i) not in out]
-
-
-def _curvature(prob: _Problem, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int],
-               h: float = 0.05, central: bool = True) -> np.ndarray:
-    """Hessian of the residual in the free parameters, by central (or forward) differences of the
-    gradient."""
-    def grad(th: Tensor) -> np.ndarray:
-        th = th.clone().requires_grad_(True)
-        g, = torch.autograd.grad(prob.residual(th, x, rows, mask), th)
-        return g.detach().numpy()[free]
-
-    H = np.zeros((len(free), len(free)))
-    g0 = None if central else grad(theta)
-    for j, i in enumerate(free):
-        e = torch.zeros_like(theta)
-        e[i] = h
-        H[:, j] = (grad(theta + e) - grad(theta - e)) / (2 * h) if g0 is None else (grad(theta + e) - g0) / h
-    return 0.5 * (H + H.T)
 
 
 def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_times_s: Any, log_poses: Any,
@@ -454,14 +468,15 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                             8 if factor == 1 and x_full_start is not None else 15)
         if stage == 0:  # identifiable directions, from the curvature at the start
             free = free_all
-            H = _curvature(prob, theta, x_tr, train, m_tr, free) if free else np.zeros((0, 0))
+            J0 = prob.jacobian(theta, x_tr, train, m_tr, free) if free else None
+            H = prob.gauss_newton(J0, train, m_tr) if J0 is not None else np.zeros((0, 0))
             sigma2 = float(prob.residual(theta, x_tr, train, m_tr)) / max(int(m_tr.sum()) * y.shape[0], 1)
             evals, evecs = np.linalg.eigh(H) if free else (np.zeros(0), np.zeros((0, 0)))
             std = np.sqrt(2 * sigma2 / np.clip(evals, 1e-300, None))
             keep = std < identifiable_std
             # the uncertainty along each refined direction with x free (the projected problem's
             # curvature, below the fixed-x one that selects the directions and sets the steps)
-            Hp = prob.reduced_curvature(theta, x_tr, train, m_tr, free, lam) if keep.any() else np.zeros((0, 0))
+            Hp = prob.reduced_curvature(theta, x_tr, train, m_tr, free, lam, J=J0) if keep.any() else np.zeros((0, 0))
             basis = np.zeros((7, int(keep.sum())))
             for j, i in enumerate(np.nonzero(keep)[0]):
                 basis[free, j] = evecs[:, i]
@@ -506,26 +521,29 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             # needs the per-state maps: with one set, the 48^3 scan's deepest minimum is at -400 ms
             # (true: -100) and the refinement is rejected.
             judge = full.one_state(theta, train, inside_f[train])
-            for i in minima:
+            # at the scan's minimum between its points (measured: the clock 2.0 -> 0.02 ms off on
+            # the validation case at 32^3, 12.7 -> 9.3 ms on the nod test's, whose steps barely move it)
+            at = [scan_vertex(cs, v, i) for i in minima]
+            for c in at:
                 th = theta.clone()
-                th[0] = float(cs[i])
+                th[0] = c
                 x_f = judge.solve_x(th, train, inside_f[train], None, lam, 5)
                 with torch.no_grad():
                     val = float(judge.residual(th, x_f, train, inside_f[train]))
                 if val < best[0]:
-                    best = (val, float(cs[i]), x_f)
+                    best = (val, c, x_f)
             x_full_start = best[2]
             theta = theta.clone()
             theta[0] = best[1]
             clock_search = {"best_correction_s": best[1] * _SCALE[0],
-                            "candidates_s": [float(cs[i]) * _SCALE[0] for i in minima],
+                            "candidates_s": [c * _SCALE[0] for c in at],
                             "step_s": clock_search_step_s,
                             "scan_corrections_s": [float(c) * _SCALE[0] for c in cs],
                             "scan_residuals": [float(r) for r in v]}
             x_tr = prob.solve_x(theta, train, m_tr, x_tr, lam, 10)
             if progress is not None:
                 progress(f"refine: clock search: best correction {best[1] * _SCALE[0] * 1e3:+.1f} ms "
-                         f"(candidates {', '.join(f'{cs[i] * _SCALE[0] * 1e3:+.0f}' for i in minima)} ms)")
+                         f"(candidates {', '.join(f'{c * _SCALE[0] * 1e3:+.0f}' for c in at)} ms)")
             lap("clock_search_s")
         # Gauss-Newton in the identifiable subspace (variable projection: x re-solved at every
         # theta; by the envelope theorem the gradient with x held there is the projected
@@ -537,9 +555,10 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         # Gauss-Newton steps reach the residual's minimum in 4 steps, and on the 32^3 and 48^3
         # grids that minimum is 3.5-4.6 deg from the true X (model error: on data made by this
         # model they end 0.18 deg off); these shorter steps stop about 1 deg off (README,
-        # "Where the bias comes from"). The full grid's by forward differences (half the
-        # gradients; BFGS corrects it anyway).
-        Hs = _curvature(prob, theta, x_tr, train, m_tr, free_idx, central=factor > 1)
+        # "Where the bias comes from"). Gauss-Newton from forward differences of the prediction
+        # (one NUFFT a parameter; BFGS corrects it anyway): measured, 3.5x faster than the
+        # Hessian from differences of the gradient, and X 0.01-0.1 deg nearer the truth.
+        Hs = prob.gauss_newton(prob.jacobian(theta, x_tr, train, m_tr, free_idx, central=False), train, m_tr)
         Bs = basis[free_idx]  # (f, k)
         Hz = Bs.T @ Hs @ Bs + 1e-9 * np.eye(Bs.shape[1])
         lap(f"stage{stage + 1}_curvature_s")

@@ -131,7 +131,7 @@ def test_reduced_curvature_is_the_hessian_of_the_projected_residual() -> None:
     exact). The curvature at fixed x (the first term alone) is several times too large here."""
     from scipy.spatial.transform import Rotation
 
-    from mocorecon.refine import _curvature, _Problem
+    from mocorecon.refine import _Problem
 
     gen = torch.Generator().manual_seed(4)
     N, C = (4, 4, 3), 2
@@ -195,8 +195,23 @@ def test_reduced_curvature_is_the_hessian_of_the_projected_residual() -> None:
             ref[a, b] = (projected(ei + ej) - projected(ei - ej) - projected(ej - ei)
                          + projected(-ei - ej)) / (4 * h * h)
     assert np.allclose(H, ref, rtol=1e-3, atol=1e-4 * np.abs(ref).max()), (H, ref)  # measured: 1e-5 apart
-    fixed = _curvature(prob, zero, x0, rows, mask, free)
-    assert (np.diag(fixed) > 1.5 * np.diag(ref)).all()  # the fixed-x curvature is not it (2.4x here)
+    # the fixed-x Gauss-Newton curvature (the steps'), against second differences of the
+    # residual at fixed x (near-zero residual: Gauss-Newton is the Hessian there) ...
+    fixed = prob.gauss_newton(prob.jacobian(zero, x0, rows, mask, free, central=False), rows, mask)
+
+    def at_x0(theta: torch.Tensor) -> float:
+        with torch.no_grad():
+            return float(prob.residual(theta, x0, rows, mask))
+
+    ref_fixed = np.zeros((3, 3))
+    for a, i in enumerate(free):
+        for b, j in enumerate(free):
+            ei, ej = torch.zeros(7, dtype=torch.float64), torch.zeros(7, dtype=torch.float64)
+            ei[i], ej[j] = h, h
+            ref_fixed[a, b] = (at_x0(ei + ej) - at_x0(ei - ej) - at_x0(ej - ei) + at_x0(-ei - ej)) / (4 * h * h)
+    assert np.allclose(fixed, ref_fixed, rtol=5e-2, atol=1e-2 * np.abs(ref_fixed).max()), (fixed, ref_fixed)
+    # ... is not the projected problem's (2.4x here)
+    assert (np.diag(fixed) > 1.5 * np.diag(ref)).all()
 
 
 @pytest.fixture(scope="module")
@@ -266,10 +281,10 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     scan = ref["clock_search"]  # the clock scan: its best candidate, where the local steps start
     assert scan["step_s"] == pytest.approx(0.02) and scan["best_correction_s"] in scan["candidates_s"]
     assert abs(scan["best_correction_s"] - 0.06) <= 0.02 + 1e-9  # the truth: 60 ms
-    # the scan's curve: every candidate is one of its points, the scan's lowest among them
-    curve = dict(zip(scan["scan_corrections_s"], scan["scan_residuals"]))
-    assert len(curve) == len(scan["scan_residuals"]) > 20 and set(scan["candidates_s"]) <= set(curve)
-    assert min(curve, key=curve.get) in scan["candidates_s"]
+    # the scan's curve; the candidates are its minima, each refined between its neighbours
+    c, v = np.array(scan["scan_corrections_s"]), np.array(scan["scan_residuals"])
+    assert len(c) == len(v) > 20 and (np.diff(c) > 0).all()
+    assert min(abs(np.array(scan["candidates_s"]) - c[v.argmin()])) <= 0.02 + 1e-9
     assert ref["delta"]["rotation_deg"] == [0.0, 0.0, 0.0]  # not refined: left at the start
     used = ref["refined"]["clock_offset_s"] if ref["accepted"] else 12.44
     assert ref["clock_offset_used_s"] == pytest.approx(used)
@@ -388,3 +403,17 @@ def test_one_state_gives_every_readout_the_dominant_states_maps() -> None:
     om, phi = prob.positions(zero, rows, mask)
     np.testing.assert_allclose(one.predict(x, om, phi, torch.zeros_like(st)).numpy(),
                                prob.predict(x, om, phi, torch.ones_like(st)).numpy(), rtol=1e-12)
+
+
+def test_scan_vertex_is_the_parabolas_minimum_between_the_neighbours() -> None:
+    from mocorecon.refine import scan_vertex
+
+    c = np.array([-0.4, -0.2, 0.0, 0.1, 0.3])  # unequal spacing
+    v = 2.0 + 3.0 * (c - 0.037) ** 2
+    assert scan_vertex(c, v, 2) == pytest.approx(0.037, abs=1e-12)  # exact for a parabola
+    assert scan_vertex(c, v, 0) == c[0] and scan_vertex(c, v, 4) == c[4]  # the ends stay
+    flat = np.array([1.0, 1.0, 1.0, 1.0, 2.0])
+    assert scan_vertex(c, flat, 2) == c[2]  # a plateau: no vertex
+    steep = np.array([5.0, 1.0, 1.0 + 1e-12, 3.0, 4.0])  # nearly a plateau to the right
+    assert c[1] <= scan_vertex(c, steep, 1) <= c[2]
+    assert scan_vertex(c, -v, 2) == c[2]  # a maximum is not refined
