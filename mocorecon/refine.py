@@ -9,9 +9,10 @@ residual ``||E(theta) x - y||^2`` over the image ``x`` and
     theta = (clock-offset correction dt [s], rotation vector of dX [rad], translation of dX [mm]),
     X <- dX X,
 
-alternating CG steps on ``x`` (Toeplitz normal operator) with L-BFGS steps on ``theta``
-(gradients through the rotated trajectory and the phase; the NUFFT's derivative in its
-sample positions is :func:`mocorecon.operators.nufft.nufft_forward`).
+alternating CG steps on ``x`` (Toeplitz normal operator) with quasi-Newton steps on
+``theta`` (Gauss-Newton, BFGS-corrected; gradients through the rotated trajectory and the
+phase; the NUFFT's derivative in its sample positions is
+:func:`mocorecon.operators.nufft.nufft_forward`).
 
 - **Coil model**: one set of maps, or one per motion state (``coil_poses``): then every
   readout takes the maps of the state nearest to its motion at the current theta (the
@@ -22,20 +23,21 @@ sample positions is :func:`mocorecon.operators.nufft.nufft_forward`).
   40 ms steps, then 20 ms ones beside the three best local minima: measured, the same
   candidates as 20 ms steps throughout, in 2/3 of the time) and its three best local minima,
   plus up to 5 points of a plateau the coarse grid cannot resolve (:func:`clock_candidates`),
-  judged on the full grid (5 CG iterations from zero each); the local (variable projection:
+  judged on the full grid (each at the scan's parabolic minimum beside it, with the dominant
+  state's maps for every readout, 5 CG iterations from zero); the local (variable projection:
   ``x`` re-solved at every ``theta``, warm-started, 4 CG iterations per trial) refinement of
   all parameters follows: 3 steps on the coarse grid (its minimum is biased: measured, it
   moves X by ~2 deg from the truth), then 4 on the full grid. The steps are Gauss-Newton with
-  the curvature at fixed ``x`` (central differences of the gradient on the coarse grid,
-  forward ones on the full grid), corrected by BFGS updates from the projected gradients (the
-  fixed-``x`` curvature overstates the projected problem's, so plain steps fall short).
+  the curvature at fixed ``x`` (``2 Re J^H J``, ``J`` by forward differences of the
+  prediction), corrected by BFGS updates from the projected gradients (the fixed-``x``
+  curvature overstates the projected problem's, so plain steps fall short).
 - **Solve box**: ``x`` lives on the bounding box of the maps' support (where the image can be
   non-zero; :mod:`mocorecon.operators.support`), as in the plain recon.
 - **Coil compression**: the data and the maps take one SVD coil transform keeping
   ``coil_energy`` (95%) of the data's energy (6 -> 4 coils on the validation case: 1.4x faster,
   the same image; 90%, 3 coils, measured to lose the clock).
-- **Identifiability**: the curvature (Gauss-Newton, by central differences of the gradient)
-  is computed at the start; only its directions that the data determine to better than
+- **Identifiability**: the curvature (Gauss-Newton, from central differences of the
+  prediction) is computed at the start; only its directions that the data determine to better than
   ``identifiable_std`` (0.5 deg / 0.5 mm / 5 ms) are refined, the others stay at their start.
   That curvature is at fixed ``x``; the projected residual's (``x`` re-solved at every theta,
   :meth:`_Problem.reduced_curvature`) is lower, so each direction's uncertainty with ``x``
