@@ -523,7 +523,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             # needs the per-state maps: with one set, the 48^3 scan's deepest minimum is at -400 ms
             # (true: -100) and the refinement is rejected.
             judge = full.one_state(theta, train, inside_f[train])
-            # at the scan's minimum between its points (measured: the clock 2.0 -> 0.02 ms off on
+            # at the scan's minimum between its points (measured: the clock 1.6 -> 0.02 ms off on
             # the validation case at 32^3, 12.7 -> 9.3 ms on the nod test's, whose steps barely move it)
             at = [scan_vertex(cs, v, i) for i in minima]
             for c in at:

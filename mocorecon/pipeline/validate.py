@@ -93,9 +93,9 @@ _MOTION_LIMITS = {"com_mf_mm": 0.75, "com_truth_mm": 2.0, "auto_minus_static": 0
 _SUDDEN = {"fov_mm": (220.0, 220.0, 220.0), "motion": "sudden", "max_rotation_deg": 12.0, "max_translation_mm": 8.0,
            "n_coils": 6}
 _REFINE_LIMITS = {"refined_over_target": 1.0, "clock_error_ms": 10.0, "rejected": 0.0, "rotation_error_deg": 2.0,
-                  "time_ratio": 20.0}
+                  "time_ratio": 15.0}
 
-#: The full suite (about 5 minutes on 2 cores).
+#: The full suite (about 3 minutes on 2 cores).
 FULL: tuple[Scenario, ...] = (
     Scenario("moderate", "3D 40^3, 2x readout oversampling, oblique slab, 6 deg / 5 mm intra-scan",
              {"matrix": (40, 40, 40), "fov_mm": (220.0, 220.0, 220.0), **_MOD}, "motion",
@@ -133,15 +133,14 @@ FULL: tuple[Scenario, ...] = (
     Scenario("refinement", "3D 32^3, three sudden moves of up to 12 deg / 8 mm; X given 3 deg / 3 mm off, "
              "the clock 100 ms off; --refine clock_offset,cross_calibration",
              {"matrix": (32, 32, 32), **_SUDDEN}, "refine", _REFINE_LIMITS,
-             note="rotation of X: target 0.5 deg not met (measured 1.0 deg: the training and held-out residuals "
-                  "are flat to 1e-4 relative along some rotations of X); time: target 5x not met (measured 10.9-12.6x "
-                  "with the solve box, which made the plain recon faster than the refinement: 1.4-1.8 s; 7.9-10.7x "
-                  "before); the image and clock limits are the issue's targets"),
+             note="rotation of X: target 0.5 deg not met (measured 1.0-1.1 deg: the training and held-out "
+                  "residuals are flat to 1e-4 relative along some rotations of X; the model's minimum lies 4.4 deg "
+                  "off); time: target 5x not met (measured 6.0-9.7x, the plain recon 1.0-2.0 s); the image and "
+                  "clock limits are the issue's targets"),
     Scenario("refinement_48", "the refinement case at 48^3 (a longer scan: the coarse grid misses the moves)",
              {"matrix": (48, 48, 48), **_SUDDEN}, "refine", _REFINE_LIMITS,
-             note="rotation of X: target 0.5 deg not met (measured 1.39 deg); time: target 5x not met (measured "
-                  "12.9-13.5x with the solve box, 10.4-12.1x before); the image and clock limits are the issue's "
-                  "targets"),
+             note="rotation of X: target 0.5 deg not met (measured 1.29 deg); time: target 5x not met (measured "
+                  "5.3-6.3x); the image and clock limits are the issue's targets"),
 )
 
 #: The quick suite (under 3 minutes; smaller grids, fewer scenarios). Its thresholds were set
