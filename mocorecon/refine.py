@@ -37,15 +37,17 @@ phase; the NUFFT's derivative in its sample positions is
   ``coil_energy`` (95%) of the data's energy (6 -> 4 coils on the validation case: 1.4x faster,
   the same image; 90%, 3 coils, measured to lose the clock).
 - **Identifiability**: the curvature (Gauss-Newton, from central differences of the
-  prediction) is computed at the start; only its directions that the data determine to better than
-  ``identifiable_std`` (0.5 deg / 0.5 mm / 5 ms) are refined, the others stay at their start.
+  prediction) is computed at the start; only its directions that the data determine to better
+  than ``identifiable_std`` (0.5 deg / 0.5 mm / 5 ms) are refined, the others stay at their start.
   That curvature is at fixed ``x``; the projected residual's (``x`` re-solved at every theta,
   :meth:`_Problem.reduced_curvature`) is lower, so each direction's uncertainty with ``x``
   free is larger (2.1-7.6x on the validation cases at 32^3 and 48^3): the sidecar reports both
-  (``std_units``, ``std_projected_units``). Selecting by the projected one was measured to
-  drop the clock of a nod (clock alone, 60 ms off, recovered within 10 ms with the fixed-x
-  selection) and, at 48^3, to send the first coarse step from the scan's best clock into the
-  next basin (-120 to -208 ms for a true -100 ms).
+  (``std_units``, ``std_projected_units``). Both come from the residual's scatter alone, not
+  the model's error: measured, X ends several of them off (README, "Calibration
+  refinement"). Selecting by the projected one was measured to drop the clock of a nod
+  (clock alone, 60 ms off, recovered within 10 ms with the fixed-x selection) and, at 48^3,
+  to send the first coarse step from the scan's best clock into the next basin (-120 to -208
+  ms for a true -100 ms).
   (A translation of ``X`` enters the motion only through ``(I - R) t``; without motion nothing
   is identifiable.) The sidecar reports the directions and their uncertainty.
 - **Safeguards**: every 10th readout is held out; the refined theta is accepted only if it
