@@ -26,8 +26,9 @@ phase; the NUFFT's derivative in its sample positions is
   judged on the full grid (each at the scan's parabolic minimum beside it, with the dominant
   state's maps for every readout, 5 CG iterations from zero); the local (variable projection:
   ``x`` re-solved at every ``theta``, warm-started, 4 CG iterations per trial) refinement of
-  all parameters follows: 3 steps on the coarse grid (its minimum is biased: measured, it
-  moves X by ~2 deg from the truth), then 4 on the full grid. The steps are Gauss-Newton with
+  all parameters follows: 3 steps on the coarse grid in the clock and X's rotation only (its
+  minimum in X's translation is biased: measured, with it X ends 4-5x farther from the truth
+  at 48^3 and 64^3), then 4 on the full grid in all the identifiable directions. The steps are Gauss-Newton with
   the curvature at fixed ``x`` (``2 Re J^H J``, ``J`` by forward differences of the
   prediction), corrected by BFGS updates from the projected gradients (the fixed-``x``
   curvature overstates the projected problem's, so plain steps fall short).
@@ -553,7 +554,24 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         # theta; by the envelope theorem the gradient with x held there is the projected
         # problem's), with a backtracking line search.
         outer = coarse_iterations if factor > 1 else outer_iterations
-        free_idx = [i for i in range(7) if np.abs(basis[i]).max() > 0]
+        # The coarse grid's steps move the clock and the rotation of X only: X's translation
+        # enters the motion only through (I - R) t and the coarse grid's minimum in it is
+        # biased. Measured on the validation case (X error after the full grid, before -> now):
+        # 48^3 1.29 deg / 2.9 mm -> 0.26 deg / 2.0 mm, 64^3 1.77 deg / 3.2 mm -> 0.44 deg /
+        # 2.3 mm (the image 1.026 -> 0.977 of its target), but 32^3 1.09 deg / 1.0 mm -> 1.18
+        # deg / 1.8 mm (two other seeds there: 0.68 -> 1.19 and 0.92 -> 1.67 deg; the images
+        # the same or better); with translation, the coarse steps took X's translation from
+        # 3.0 to 4.4 mm at 48^3 and the full grid's steps traded the rotation against it.
+        sub = basis
+        if factor > 1:
+            no_t = basis.copy()
+            no_t[4:] = 0.0
+            u, sv, _ = np.linalg.svd(no_t, full_matrices=False)
+            sub = u[:, sv > 1e-6]  # orthonormal, in the identifiable subspace's clock and rotation
+        if sub.shape[1] == 0:  # the clock and X's rotation not identifiable: the full grid only
+            lap(f"stage{stage + 1}_steps_s")
+            continue
+        free_idx = [i for i in range(7) if np.abs(sub[i]).max() > 0]
         # The steps' curvature is the one at fixed x, not the projected problem's
         # (_Problem.reduced_curvature): measured on the validation case, exact variable-projection
         # Gauss-Newton steps reach the residual's minimum in 4 steps, and on the 32^3 and 48^3
@@ -563,7 +581,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         # (one NUFFT a parameter; BFGS corrects it anyway): measured, 3.5x faster than the
         # Hessian from differences of the gradient, and X 0.01-0.1 deg nearer the truth.
         Hs = prob.gauss_newton(prob.jacobian(theta, x_tr, train, m_tr, free_idx, central=False), train, m_tr)
-        Bs = basis[free_idx]  # (f, k)
+        Bs = sub[free_idx]  # (f, k)
         Hz = Bs.T @ Hs @ Bs + 1e-9 * np.eye(Bs.shape[1])
         lap(f"stage{stage + 1}_curvature_s")
         g_prev: np.ndarray | None = None
@@ -572,7 +590,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             th = theta.clone().requires_grad_(True)
             loss = prob.residual(th, x_tr, train, m_tr)
             g, = torch.autograd.grad(loss, th)
-            gz = basis.T @ g.detach().numpy()
+            gz = sub.T @ g.detach().numpy()
             if g_prev is not None and s_prev is not None:
                 # BFGS update: the curvature at fixed x overstates the projected problem's (x
                 # re-solved at every theta absorbs part of each change), so plain Gauss-Newton
@@ -583,7 +601,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                     Hsv = Hz @ s_prev
                     Hz = Hz + np.outer(yv, yv) / sy - np.outer(Hsv, Hsv) / float(s_prev @ Hsv)
             dz = -np.linalg.solve(Hz, gz)
-            step_full = torch.as_tensor(basis @ dz)
+            step_full = torch.as_tensor(sub @ dz)
             f0, accepted_step = float(loss.detach()), None
 
             for t in (1.0, 0.5, 0.25, 0.125):
@@ -598,7 +616,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 break
             before = theta
             theta, x_tr, fc = accepted_step
-            g_prev, s_prev = gz, basis.T @ (theta - before).numpy()
+            g_prev, s_prev = gz, sub.T @ (theta - before).numpy()
             history.append(fc)
             step = (theta - before).abs().numpy()
             if progress is not None:
