@@ -133,14 +133,13 @@ FULL: tuple[Scenario, ...] = (
     Scenario("refinement", "3D 32^3, three sudden moves of up to 12 deg / 8 mm; X given 3 deg / 3 mm off, "
              "the clock 100 ms off; --refine clock_offset,cross_calibration",
              {"matrix": (32, 32, 32), **_SUDDEN}, "refine", _REFINE_LIMITS,
-             note="rotation of X: target 0.5 deg not met (measured 1.0-1.1 deg: the training and held-out "
-                  "residuals are flat to 1e-4 relative along some rotations of X; the model's minimum lies 4.4 deg "
-                  "off); time: target 5x not met (measured 6.0-9.7x, the plain recon 1.0-2.0 s); the image and "
-                  "clock limits are the issue's targets"),
+             note="rotation of X: target 0.5 deg not met at 32^3 (measured 1.2 deg; 0.26 deg at 48^3, 0.44 deg "
+                  "at 64^3: README); time: target 5x not met (measured 6.0-9.7x, the plain recon 1.0-2.0 s); "
+                  "the image and clock limits are the issue's targets"),
     Scenario("refinement_48", "the refinement case at 48^3 (a longer scan: the coarse grid misses the moves)",
              {"matrix": (48, 48, 48), **_SUDDEN}, "refine", _REFINE_LIMITS,
-             note="rotation of X: target 0.5 deg not met (measured 1.29 deg); time: target 5x not met (measured "
-                  "5.3-6.3x); the image and clock limits are the issue's targets"),
+             note="rotation of X: target 0.5 deg met (measured 0.26 deg; the limit is the 32^3 case's); time: "
+                  "target 5x not met (measured 5.5-7.5x); the image and clock limits are the issue's targets"),
 )
 
 #: The quick suite (under 3 minutes; smaller grids, fewer scenarios). Its thresholds were set
