@@ -72,6 +72,23 @@ def test_position_gradient_matches_finite_differences() -> None:
         assert float(g[d, j]) == pytest.approx(float(fd), rel=2e-3, abs=2e-3 * float(g.abs().max()))
 
 
+def _tilting_log(max_deg: float, shift_mm: list[float]) -> tuple[PoseLog, torch.Tensor]:
+    """A 41-sample log (87.5 .. 91.5 s, device clock) tilting steadily to ``max_deg`` about a
+    fixed oblique axis while shifting by ``shift_mm``, and a cross-calibration X (4, 4) with a
+    rotation and a 24 mm translation."""
+    from scipy.spatial.transform import Rotation
+
+    log_t = torch.linspace(-1.0, 3.0, 41, dtype=torch.float64) + 87.5
+    poses = np.tile(np.eye(4), (41, 1, 1))
+    ang = np.linspace(0, max_deg, 41)
+    poses[:, :3, :3] = Rotation.from_rotvec(np.radians(ang)[:, None] * np.array([0.3, 0.8, 0.5])).as_matrix()
+    poses[:, :3, 3] = np.linspace(0, 1, 41)[:, None] * np.array(shift_mm)
+    X0 = np.eye(4)
+    X0[:3, :3] = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix()
+    X0[:3, 3] = [10.0, -5.0, 20.0]
+    return PoseLog(log_t, torch.as_tensor(poses)), torch.as_tensor(X0)
+
+
 def test_refinement_residual_gradient_matches_finite_differences() -> None:
     """d residual / d theta (clock, rotation, translation of X) by autograd through the pose
     interpolation, the frame chain, the augmented k-space and the NUFFT, against central
@@ -90,19 +107,10 @@ def test_refinement_residual_gradient_matches_finite_differences() -> None:
     k[..., 1] = (ky.reshape(-1, 1) * 2 * math.pi / (N[1] * dv[1])).expand(R, S)
     k[..., 2] = (kz.reshape(-1, 1) * 2 * math.pi / (N[2] * dv[2])).expand(R, S)
     times = torch.linspace(0.0, 1.1, R, dtype=torch.float64) + 100.0
-    log_t = torch.linspace(-1.0, 3.0, 41, dtype=torch.float64) + 87.5
-    from scipy.spatial.transform import Rotation
-
-    poses = np.tile(np.eye(4), (41, 1, 1))
-    ang = np.linspace(0, 6, 41)
-    poses[:, :3, :3] = Rotation.from_rotvec(np.radians(ang)[:, None] * np.array([0.3, 0.8, 0.5])).as_matrix()
-    poses[:, :3, 3] = np.linspace(0, 1, 41)[:, None] * np.array([2.0, -1.0, 3.0])
-    X0 = np.eye(4)
-    X0[:3, :3] = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix()
-    X0[:3, 3] = [10.0, -5.0, 20.0]
+    log, X0 = _tilting_log(6.0, [2.0, -1.0, 3.0])
     y = torch.zeros(C, R, S, dtype=torch.complex64)
-    prob = _Problem(y, k, times, PoseLog(log_t, torch.as_tensor(poses)), torch.as_tensor(X0), 12.5, 100.0,
-                    torch.eye(4, dtype=torch.float64), maps, dv, "finufft", torch.complex64)
+    prob = _Problem(y, k, times, log, X0, 12.5, 100.0, torch.eye(4, dtype=torch.float64), maps, dv, "finufft",
+                    torch.complex64)
     rows = torch.arange(R)
     mask = torch.ones(R, S, dtype=torch.bool)
     with torch.no_grad():  # data of the model at theta = 0 (a small residual: float32 differences resolve)
@@ -129,7 +137,6 @@ def test_reduced_curvature_is_the_hessian_of_the_projected_residual() -> None:
     of the projected residual ``min_x ||E(theta) x - y||^2 + lam ||x||^2`` (over ``||y||^2``),
     each ``x`` an exact dense solve, at noise-free data of theta = 0 (where Gauss-Newton is
     exact). The curvature at fixed x (the first term alone) is several times too large here."""
-    from scipy.spatial.transform import Rotation
 
     from mocorecon.refine import _Problem
 
@@ -147,17 +154,10 @@ def test_reduced_curvature_is_the_hessian_of_the_projected_residual() -> None:
     k[..., 2] = (kz.reshape(-1, 1) * 2 * math.pi / (N[2] * dv[2])).expand(R, S)
     k = k * 0.8  # inside the k-space box
     times = torch.linspace(0.0, 1.1, R, dtype=torch.float64) + 100.0
-    log_t = torch.linspace(-1.0, 3.0, 41, dtype=torch.float64) + 87.5
-    poses = np.tile(np.eye(4), (41, 1, 1))
-    ang = np.linspace(0, 10, 41)
-    poses[:, :3, :3] = Rotation.from_rotvec(np.radians(ang)[:, None] * np.array([0.3, 0.8, 0.5])).as_matrix()
-    poses[:, :3, 3] = np.linspace(0, 1, 41)[:, None] * np.array([4.0, -2.0, 6.0])
-    X0 = np.eye(4)
-    X0[:3, :3] = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix()
-    X0[:3, 3] = [10.0, -5.0, 20.0]
+    log, X0 = _tilting_log(10.0, [4.0, -2.0, 6.0])
     y0 = torch.zeros(C, R, S, dtype=torch.complex128)
-    prob = _Problem(y0, k, times, PoseLog(log_t, torch.as_tensor(poses)), torch.as_tensor(X0), 12.5, 100.0,
-                    torch.eye(4, dtype=torch.float64), maps, dv, "finufft", torch.complex128)
+    prob = _Problem(y0, k, times, log, X0, 12.5, 100.0, torch.eye(4, dtype=torch.float64), maps, dv, "finufft",
+                    torch.complex128)
     rows, mask = torch.arange(R), torch.ones(R, S, dtype=torch.bool)
     grids = torch.meshgrid(*[torch.arange(n, dtype=torch.float64) - n // 2 for n in N], indexing="ij")
     u = torch.stack([g.reshape(-1) for g in grids])  # (3, V)
