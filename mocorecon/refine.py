@@ -28,8 +28,8 @@ phase; the NUFFT's derivative in its sample positions is
   ``x`` re-solved at every ``theta``, warm-started, 4 CG iterations per trial) refinement of
   all parameters follows: 3 steps on the coarse grid in the clock and X's rotation only (its
   minimum in X's translation is biased: measured, with it X ends 4-5x farther from the truth
-  at 48^3 and 64^3), then 4 on the full grid in all the identifiable directions. The steps are Gauss-Newton with
-  the curvature at fixed ``x`` (``2 Re J^H J``, ``J`` by forward differences of the
+  at 48^3 and 64^3), then 4 on the full grid in all the identifiable directions. The steps
+  are Gauss-Newton with the curvature at fixed ``x`` (``2 Re J^H J``, ``J`` by forward differences of the
   prediction), corrected by BFGS updates from the projected gradients (the fixed-``x``
   curvature overstates the projected problem's, so plain steps fall short).
 - **Solve box**: ``x`` lives on the bounding box of the maps' support (where the image can be
@@ -133,7 +133,9 @@ class RefinementResult:
         ``x``, ``std_projected_units`` with ``x`` free (the larger, honest one).
     clock_search : dict
         The clock scan (empty when the clock is not refined): ``best_correction_s`` (where
-        the local steps start), ``candidates_s`` (judged on the full grid) and ``step_s``.
+        the local steps start), ``candidates_s`` (judged on the full grid), ``step_s``, and
+        the scan itself: ``scan_corrections_s`` (increasing clock corrections, s) and
+        ``scan_residuals`` (the coarse grid's relative training residual at each).
     residual : dict
         Held-out relative residual before and after; training residual history.
     timings_s : dict
@@ -295,12 +297,15 @@ class _Problem:
                             if p0 is None else (plus - p0) / h)
             return torch.stack(cols)
 
+    def data_energy(self, rows: Tensor, mask: Tensor) -> float:
+        """``||y||^2`` over the samples ``mask`` (r, S) of ``rows`` (units of ``y`` squared)."""
+        return float((self.y[:, rows][:, mask].abs().to(torch.float64) ** 2).sum())
+
     def gauss_newton(self, J: Tensor, rows: Tensor, mask: Tensor) -> np.ndarray:
         """Gauss-Newton curvature (f, f) of the residual ``||E(theta) x - y||^2 / ||y||^2`` at fixed
         ``x``: ``2 Re J^H J / ||y||^2``, ``J`` from :meth:`jacobian`."""
         Jf = J.reshape(J.shape[0], -1).to(torch.complex128)
-        norm = float((self.y[:, rows][:, mask].abs().to(torch.float64) ** 2).sum())
-        H = 2 * (Jf.conj() @ Jf.T).real.numpy() / norm
+        H = 2 * (Jf.conj() @ Jf.T).real.numpy() / self.data_energy(rows, mask)
         return 0.5 * (H + H.T)
 
     def reduced_curvature(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int],
@@ -321,8 +326,8 @@ class _Problem:
             lam = lam_rel * int(mask.sum())
             w = cg(lambda v: op.normal(v) + lam * v, b, max_iterations=iterations, tolerance=1e-4, batch_ndim=1).x
             bf, wf = (t.reshape(len(free), -1).to(torch.complex128) for t in (b, w))
-            norm = float((self.y[:, rows][:, mask].abs().to(torch.float64) ** 2).sum())
-            H = self.gauss_newton(J, rows, mask) - 2 * (bf.conj() @ wf.T).real.numpy() / norm
+            absorbed = 2 * (bf.conj() @ wf.T).real.numpy() / self.data_energy(rows, mask)
+            H = self.gauss_newton(J, rows, mask) - absorbed
         return 0.5 * (H + H.T)
 
 
@@ -636,7 +641,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         r0 = prob_f.residual_per_readout(theta0, x0, hold, m_ho)
         x1 = prob_f.solve_x(theta, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
         r1 = prob_f.residual_per_readout(theta, x1, hold, m_ho)
-    norm = float((prob_f.y[:, hold][:, m_ho].abs().to(f64) ** 2).sum())
+    norm = prob_f.data_energy(hold, m_ho)
     before, after = float(r0.sum()) / norm, float(r1.sum()) / norm
     # Paired test over the held-out readouts: the decrease must stand out of the readout-to-
     # readout scatter of the differences (z > held_out_z), not only be positive; noise fitted on

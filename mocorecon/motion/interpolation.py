@@ -57,7 +57,8 @@ class PoseLog:
     times : Tensor, shape (N,)
         float64 seconds, strictly increasing.
     poses : Tensor, shape (N, 4, 4)
-        Rigid poses at ``times``.
+        Rigid poses at ``times`` in any one frame, translations in mm (the refinement's: the
+        tracking log's marker -> device poses); the poses returned are in that frame.
     """
 
     def __init__(self, times: Any, poses: Tensor, *, _validated: bool = False) -> None:
