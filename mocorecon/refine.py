@@ -32,6 +32,13 @@ phase; the NUFFT's derivative in its sample positions is
   are Gauss-Newton with the curvature at fixed ``x`` (``2 Re J^H J``, ``J`` by forward differences of the
   prediction), corrected by BFGS updates from the projected gradients (the fixed-``x``
   curvature overstates the projected problem's, so plain steps fall short).
+- **Samples inside the grid**: each stage fits the samples whose positions at its start lie
+  inside the grid's k-space box, with 2% slack (:meth:`_Problem.in_band`; the recon keeps those
+  inside the box), the
+  clock candidates those inside at every candidate, the held-out check those inside both before
+  and after. The grid cannot represent the others; clamped onto the box's edge instead, they
+  pulled X's rotation 1.18 deg off on the validation case at 32^3 (now 0.36 deg, 4% of the
+  samples left out; README, "The samples outside the grid").
 - **Solve box**: ``x`` lives on the bounding box of the maps' support (where the image can be
   non-zero; :mod:`mocorecon.operators.support`), as in the plain recon.
 - **Coil compression**: the data and the maps take one SVD coil transform keeping
@@ -76,7 +83,7 @@ from torch import Tensor
 from .coils.compression import svd_compression
 from .coils.resample import upsample_centered
 from .geometry.rotations import axis_angle_to_matrix
-from .kspace.augmented import augment_kspace
+from .kspace.augmented import augment_kspace, grid_box_mask
 from .motion.interpolation import PoseLog
 from .motion.states import pose_features
 from .operators.encoding import EncodingOperator
@@ -106,6 +113,12 @@ _HELD_OUT_ITERATIONS = 12
 #: makes the refinement 11% faster (three paired runs: 9.2 against 10.4 s) and moves X by
 #: 0.004 deg; the residual (about 1e-2 relative) is far above that error.
 _PREDICT_EPS = 1e-4
+#: The refinement's samples are those inside the grid's k-space box enlarged by this fraction
+#: (:meth:`_Problem.in_band`). The Cartesian grid's Nyquist edge (-pi) leaves the box at any
+#: rotation by a hair, where the periodic NUFFT still models it; measured, without this slack
+#: the nod test's clock (clock only, 60 ms off) lost those samples and ended 33 ms off instead
+#: of 9.3, and with 0.05 X's rotation at 32^3 ended 0.78 deg off instead of 0.36.
+_BAND_SLACK = 0.02
 _NAMES = ("clock_offset_s", "rotation_x_rad", "rotation_y_rad", "rotation_z_rad",
           "translation_x_mm", "translation_y_mm", "translation_z_mm")
 
@@ -247,6 +260,16 @@ class _Problem:
         om = (aug.k_rotated * self.dv)[mask].T.clamp(-math.pi, math.pi)
         phi = aug.phi[mask] if self.box is None else aug.phi[mask] + self.box.phase(om)
         return om.contiguous(), phi
+
+    def in_band(self, theta: Tensor, rows: Tensor, mask: Tensor) -> Tensor:
+        """The samples ``mask`` (r, S) of ``rows`` whose positions at theta lie inside the grid's
+        k-space box ``|k dv| <= pi`` (the recon's rule,
+        :func:`~mocorecon.kspace.augmented.grid_box_mask`) enlarged by :data:`_BAND_SLACK`: the
+        grid cannot represent the others. Fixed per stage (the residuals at different theta
+        compare the same samples); :meth:`positions` clamps the few that leave the box later."""
+        with torch.no_grad():
+            aug = augment_kspace(self.k_nom[rows], self.motion(theta.detach())[rows])
+            return mask & grid_box_mask(aug.k_rotated / (1 + _BAND_SLACK), self.dv)
 
     def residual(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor) -> Tensor:
         """``||E(theta) x - y||^2 / ||y||^2`` over the samples ``mask`` (r, S) of ``rows``."""
@@ -473,7 +496,10 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             maps_full.reshape(-1, *maps_full.shape[2:]), N).reshape(*maps_full.shape[:2], *N), dv)
         margin = 0.9 if factor > 1 else 1.0  # room for the rotated positions of the coarse grid
         inside = ((k_nom * dv).abs() <= math.pi * margin).all(-1) & valid
-        m_tr = inside[train]
+        # the samples inside the grid's box at the stage's start (measured on the validation
+        # case at 32^3: clamping the others instead, X ended 1.18 deg off, and 0.36 deg off
+        # with them left out; README, "The samples outside the grid")
+        m_tr = prob.in_band(theta, train, inside[train])
         x_tr = prob.solve_x(theta, train, m_tr, x_full_start if factor == 1 else None, lam,
                             8 if factor == 1 and x_full_start is not None else 15)
         if stage == 0:  # identifiable directions, from the curvature at the start
@@ -530,16 +556,21 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             # 32^3 and 48^3, and the clock search 35 -> 18 s at 64^3 (6 candidates). The scan itself
             # needs the per-state maps: with one set, the 48^3 scan's deepest minimum is at -400 ms
             # (true: -100) and the refinement is rejected.
-            judge = full.one_state(theta, train, inside_f[train])
             # at the scan's minimum between its points (measured: the clock 1.6 -> 0.02 ms off on
             # the validation case at 32^3, 12.7 -> 9.3 ms on the nod test's, whose steps barely move it)
             at = [scan_vertex(cs, v, i) for i in minima]
+            m_j = inside_f[train]  # the samples inside the grid's box at every candidate
             for c in at:
                 th = theta.clone()
                 th[0] = c
-                x_f = judge.solve_x(th, train, inside_f[train], None, lam, 5)
+                m_j = full.in_band(th, train, m_j)
+            judge = full.one_state(theta, train, m_j)
+            for c in at:
+                th = theta.clone()
+                th[0] = c
+                x_f = judge.solve_x(th, train, m_j, None, lam, 5)
                 with torch.no_grad():
-                    val = float(judge.residual(th, x_f, train, inside_f[train]))
+                    val = float(judge.residual(th, x_f, train, m_j))
                 if val < best[0]:
                     best = (val, c, x_f)
             x_full_start = best[2]
@@ -635,7 +666,9 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         lap(f"stage{stage + 1}_steps_s")
     # held-out check on the full grid: x fitted on the training readouts for each theta
     prob_f = full
-    m_tr, m_ho = inside_f[train], inside_f[hold]
+    # the samples inside the grid's box both before and after
+    m_tr = prob_f.in_band(theta0, train, prob_f.in_band(theta, train, inside_f[train]))
+    m_ho = prob_f.in_band(theta0, hold, prob_f.in_band(theta, hold, inside_f[hold]))
     with torch.no_grad():
         x0 = prob_f.solve_x(theta0, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
         r0 = prob_f.residual_per_readout(theta0, x0, hold, m_ho)

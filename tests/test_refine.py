@@ -417,3 +417,40 @@ def test_scan_vertex_is_the_parabolas_minimum_between_the_neighbours() -> None:
     steep = np.array([5.0, 1.0, 1.0 + 1e-12, 3.0, 4.0])  # nearly a plateau to the right
     assert c[1] <= scan_vertex(c, steep, 1) <= c[2]
     assert scan_vertex(c, -v, 2) == c[2]  # a maximum is not refined
+
+
+def test_in_band_keeps_the_samples_whose_moved_positions_stay_inside_the_grid() -> None:
+    """The refinement's samples of a stage: those whose positions at theta, ``R^T k`` of each
+    readout's rotation ``R``, stay inside the grid's box ``|k dv| <= pi`` (the recon's rule) with
+    the refinement's slack; the grid cannot represent the others. Checked against scipy's
+    rotation of the nominal positions."""
+    from scipy.spatial.transform import Rotation
+
+    from mocorecon.refine import _BAND_SLACK, _Problem
+
+    gen = torch.Generator().manual_seed(11)
+    C, N = 1, (8, 8, 6)
+    R, S = N[1] * N[2], 32
+    dv = torch.tensor([5.0, 5.0, 6.0], dtype=torch.float64)
+    k = (torch.rand(R, S, 3, dtype=torch.float64, generator=gen) - 0.5) * 2 * math.pi / dv * 0.98
+    times = torch.linspace(0.0, 1.0, R, dtype=torch.float64) + 100.0
+    log_t = torch.tensor([80.0, 87.5 + 0.7, 87.5 + 0.7001, 95.0], dtype=torch.float64)  # a step 70% in
+    rot = Rotation.from_rotvec(np.radians(15.0) * np.array([0.36, 0.48, 0.8]))
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    poses[2:, :3, :3] = rot.as_matrix()
+    poses[2:, :3, 3] = [3.0, 0.0, -2.0]
+    eye = torch.eye(4, dtype=torch.float64)
+    prob = _Problem(torch.zeros(C, R, S, dtype=torch.complex128), k, times, PoseLog(log_t, torch.as_tensor(poses)),
+                    eye, 12.5, 100.0, eye, torch.ones(C, *N, dtype=torch.complex128), dv, "finufft",
+                    torch.complex128)
+    rows = torch.arange(R)
+    mask = torch.rand(R, S, generator=gen) > 0.2
+    got = prob.in_band(torch.zeros(7, dtype=torch.float64), rows, mask).numpy()
+    moved = (times > 100.7001).numpy()
+    k_np = k.numpy()
+    k_moved = rot.inv().apply(k_np.reshape(-1, 3)).reshape(R, S, 3)  # R^T k
+    at = np.where(moved[:, None, None], k_moved, k_np)
+    expected = mask.numpy() & (np.abs(at * dv.numpy()) <= math.pi * (1 + _BAND_SLACK)).all(-1)
+    assert moved.mean() == pytest.approx(0.3, abs=0.05)
+    assert (~expected & mask.numpy()).sum() > 30  # the rotation takes corners out of the box
+    np.testing.assert_array_equal(got, expected)

@@ -124,7 +124,9 @@ def test_a_million_rows_in_one_pass(tmp_path: Path) -> None:
         tracemalloc.stop()
     assert len(log) == n and log.poses.shape == (n, 4, 4)
     np.testing.assert_allclose(log.poses[-1, :3, 3], [(n - 1) % 7 + 0.25, -1.5, (n - 1) % 3 + 0.125])
-    assert cpu < 2.0, f"{cpu:.2f} s"
+    # measured 2.06 s (under tracemalloc) on the slowest 2-core machine this suite has run on;
+    # the limit is there to catch a loop over the rows, not a slower machine
+    assert cpu < 6.0, f"{cpu:.2f} s"
     assert peak < 300e6, f"{peak / 1e6:.0f} MB"
     # an error on the last line is still named by its line
     bad = tmp_path / "bad.csv"
