@@ -34,11 +34,10 @@ phase; the NUFFT's derivative in its sample positions is
   curvature overstates the projected problem's, so plain steps fall short).
 - **Samples inside the grid**: each stage fits the samples whose positions at its start lie
   inside the grid's k-space box, with 2% slack (:meth:`_Problem.in_band`; the recon keeps those
-  inside the box), the
-  clock candidates those inside at every candidate, the held-out check those inside both before
-  and after. The grid cannot represent the others; clamped onto the box's edge instead, they
-  pulled X's rotation 1.18 deg off on the validation case at 32^3 (now 0.36 deg, 4% of the
-  samples left out; README, "The samples outside the grid").
+  inside the box); the clock candidates, those inside at every candidate; the held-out check,
+  those inside both before and after. The grid cannot represent the others; clamped onto the
+  box's edge instead, they pulled X's rotation 1.18 deg off on the validation case at 32^3
+  (now 0.36 deg, 4% of the samples left out; README, "The samples outside the grid").
 - **Solve box**: ``x`` lives on the bounding box of the maps' support (where the image can be
   non-zero; :mod:`mocorecon.operators.support`), as in the plain recon.
 - **Coil compression**: the data and the maps take one SVD coil transform keeping
