@@ -82,7 +82,7 @@ from torch import Tensor
 from .coils.compression import svd_compression
 from .coils.resample import upsample_centered
 from .geometry.rotations import axis_angle_to_matrix
-from .kspace.augmented import augment_kspace, grid_box_mask
+from .kspace.augmented import AugmentedKspace, augment_kspace, grid_box_mask
 from .motion.interpolation import PoseLog
 from .motion.states import pose_features
 from .operators.encoding import EncodingOperator
@@ -252,23 +252,30 @@ class _Problem:
         A = X[None] @ A_dev @ torch.linalg.inv(X)[None]
         return self.S0[None] @ A @ self.S0_inv[None]
 
+    def augmented(self, theta: Tensor, rows: Tensor) -> AugmentedKspace:
+        """The augmented k-space of ``rows`` at theta: ``k_rotated`` (r, S, 3) rad/mm and ``phi``
+        (r, S) rad, logical frame (:func:`~mocorecon.kspace.augmented.augment_kspace`)."""
+        return augment_kspace(self.k_nom[rows], self.motion(theta)[rows])
+
     def positions(self, theta: Tensor, rows: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """Rotated positions (3, K) rad/voxel and phases (K,) of the samples ``mask`` of ``rows``."""
-        B = self.motion(theta)[rows]
-        aug = augment_kspace(self.k_nom[rows], B)
+        aug = self.augmented(theta, rows)
         om = (aug.k_rotated * self.dv)[mask].T.clamp(-math.pi, math.pi)
         phi = aug.phi[mask] if self.box is None else aug.phi[mask] + self.box.phase(om)
         return om.contiguous(), phi
 
-    def in_band(self, theta: Tensor, rows: Tensor, mask: Tensor) -> Tensor:
-        """The samples ``mask`` (r, S) of ``rows`` whose positions at theta lie inside the grid's
-        k-space box ``|k dv| <= pi`` (the recon's rule,
-        :func:`~mocorecon.kspace.augmented.grid_box_mask`) enlarged by :data:`_BAND_SLACK`: the
-        grid cannot represent the others. Fixed per stage (the residuals at different theta
-        compare the same samples); :meth:`positions` clamps the few that leave the box later."""
+    def in_band(self, thetas: list[Tensor], rows: Tensor, mask: Tensor) -> Tensor:
+        """The samples ``mask`` (r, S) of ``rows`` whose positions (logical frame, rad/mm) at every
+        theta of ``thetas`` lie inside the grid's k-space box ``|k dv| <= pi`` (``dv`` in mm; the
+        recon's rule, :func:`~mocorecon.kspace.augmented.grid_box_mask`) enlarged by
+        :data:`_BAND_SLACK`: the grid cannot represent the others. Fixed per stage (the
+        residuals at different theta compare the same samples); :meth:`positions` clamps the
+        few that leave the box later."""
         with torch.no_grad():
-            aug = augment_kspace(self.k_nom[rows], self.motion(theta.detach())[rows])
-            return mask & grid_box_mask(aug.k_rotated / (1 + _BAND_SLACK), self.dv)
+            for theta in thetas:
+                k = self.augmented(theta.detach(), rows).k_rotated
+                mask = mask & grid_box_mask(k / (1 + _BAND_SLACK), self.dv)
+        return mask
 
     def residual(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor) -> Tensor:
         """``||E(theta) x - y||^2 / ||y||^2`` over the samples ``mask`` (r, S) of ``rows``."""
@@ -498,7 +505,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         # the samples inside the grid's box at the stage's start (measured on the validation
         # case at 32^3: clamping the others instead, X ended 1.18 deg off, and 0.36 deg off
         # with them left out; README, "The samples outside the grid")
-        m_tr = prob.in_band(theta, train, inside[train])
+        m_tr = prob.in_band([theta], train, inside[train])
         x_tr = prob.solve_x(theta, train, m_tr, x_full_start if factor == 1 else None, lam,
                             8 if factor == 1 and x_full_start is not None else 15)
         if stage == 0:  # identifiable directions, from the curvature at the start
@@ -558,15 +565,10 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             # at the scan's minimum between its points (measured: the clock 1.6 -> 0.02 ms off on
             # the validation case at 32^3, 12.7 -> 9.3 ms on the nod test's, whose steps barely move it)
             at = [scan_vertex(cs, v, i) for i in minima]
-            m_j = inside_f[train]  # the samples inside the grid's box at every candidate
-            for c in at:
-                th = theta.clone()
-                th[0] = c
-                m_j = full.in_band(th, train, m_j)
+            at_theta = [torch.cat([theta.new_tensor([c]), theta[1:]]) for c in at]
+            m_j = full.in_band(at_theta, train, inside_f[train])  # inside the box at every candidate
             judge = full.one_state(theta, train, m_j)
-            for c in at:
-                th = theta.clone()
-                th[0] = c
+            for c, th in zip(at, at_theta):
                 x_f = judge.solve_x(th, train, m_j, None, lam, 5)
                 with torch.no_grad():
                     val = float(judge.residual(th, x_f, train, m_j))
@@ -666,8 +668,8 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     # held-out check on the full grid: x fitted on the training readouts for each theta
     prob_f = full
     # the samples inside the grid's box both before and after
-    m_tr = prob_f.in_band(theta0, train, prob_f.in_band(theta, train, inside_f[train]))
-    m_ho = prob_f.in_band(theta0, hold, prob_f.in_band(theta, hold, inside_f[hold]))
+    m_tr = prob_f.in_band([theta0, theta], train, inside_f[train])
+    m_ho = prob_f.in_band([theta0, theta], hold, inside_f[hold])
     with torch.no_grad():
         x0 = prob_f.solve_x(theta0, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
         r0 = prob_f.residual_per_readout(theta0, x0, hold, m_ho)

@@ -445,7 +445,7 @@ def test_in_band_keeps_the_samples_whose_moved_positions_stay_inside_the_grid() 
                     torch.complex128)
     rows = torch.arange(R)
     mask = torch.rand(R, S, generator=gen) > 0.2
-    got = prob.in_band(torch.zeros(7, dtype=torch.float64), rows, mask).numpy()
+    got = prob.in_band([torch.zeros(7, dtype=torch.float64)], rows, mask).numpy()
     moved = (times > 100.7001).numpy()
     k_np = k.numpy()
     k_moved = rot.inv().apply(k_np.reshape(-1, 3)).reshape(R, S, 3)  # R^T k
