@@ -110,7 +110,10 @@ _HELD_OUT_ITERATIONS = 12
 #: finufft tolerance of the model's predictions (the residual, its gradient and curvature):
 #: measured on the validation case, 1e-4 instead of 1e-6 (complex64's floor, about 3e-6 here)
 #: makes the refinement 11% faster (three paired runs: 9.2 against 10.4 s) and moves X by
-#: 0.004 deg; the residual (about 1e-2 relative) is far above that error.
+#: 0.004 deg; the residual (about 1e-2 relative) is far above that error. The x fits'
+#: operators take it too (:meth:`_Problem.fit`: their right-hand side and their residual, from
+#: the same plans; with the motion cached, the refined recon at 32^3 27.2 and 28.4 -> 23.9 and
+#: 24.6 s in two paired runs, X moves by 0.0004 deg).
 _PREDICT_EPS = 1e-4
 #: The refinement's samples are those inside the grid's k-space box enlarged by this fraction
 #: (:meth:`_Problem.in_band`). The Cartesian grid's Nyquist edge (-pi) leaves the box at any
@@ -186,9 +189,11 @@ class _Problem:
 
     def __init__(self, y: Tensor, k_nom: Tensor, times: Tensor, log: PoseLog, X0: Tensor,
                  clock0: float, t_ref: float, S0: Tensor, maps: Tensor, dv: Tensor, backend: str,
-                 dtype: torch.dtype, state_poses: Tensor | None = None) -> None:
+                 dtype: torch.dtype, state_poses: Tensor | None = None,
+                 motion_cache: dict[str, Any] | None = None) -> None:
         self.y, self.k_nom, self.times = y, k_nom, times  # (C, R, S), (R, S, 3), (R,)
         self.log, self.X0 = log, X0
+        self._motion_cache = {} if motion_cache is None else motion_cache  # {"key": theta's bytes, "value": motion}
         self.clock0, self.t_ref = clock0, t_ref
         self.S0, self.S0_inv = S0, torch.linalg.inv(S0)
         if maps.ndim == k_nom.shape[-1] + 1:
@@ -242,7 +247,18 @@ class _Problem:
         return pred * torch.polar(torch.ones_like(phi), -phi).to(pred.dtype)
 
     def motion(self, theta: Tensor) -> Tensor:
-        """Logical-frame motion (R, 4, 4) of every readout for theta (scaled units)."""
+        """Logical-frame motion (R, 4, 4) of every readout for theta (scaled units). Without
+        gradient, the last theta's is reused (shared by the problems of one refinement: the
+        motion does not depend on the grid)."""
+        if theta.requires_grad and torch.is_grad_enabled():
+            return self._motion(theta)
+        key = theta.detach().numpy().tobytes()
+        if self._motion_cache.get("key") != key:
+            with torch.no_grad():
+                self._motion_cache.update(key=key, value=self._motion(theta.detach()))
+        return self._motion_cache["value"]
+
+    def _motion(self, theta: Tensor) -> Tensor:
         th = theta * torch.as_tensor(_SCALE)
         shift = self.clock0 + th[0]
         query = torch.cat([(self.t_ref - shift).reshape(1), self.times - shift])
@@ -294,20 +310,32 @@ class _Problem:
         return torch.zeros(len(rows), dtype=torch.float64).index_add_(0, row, err)
 
     def operator(self, theta: Tensor, rows: Tensor, mask: Tensor) -> EncodingOperator:
-        """``E(theta)`` over the samples ``mask`` of ``rows`` (no gradient)."""
+        """``E(theta)`` over the samples ``mask`` of ``rows`` (no gradient; its NUFFTs at the
+        predictions' tolerance, :data:`_PREDICT_EPS`)."""
         with torch.no_grad():
             om, phi = self.positions(theta.detach(), rows, mask)
             return EncodingOperator(self.maps, om, phi, state=self.states(theta, rows, mask), backend=self.backend,
-                                    dtype=self.dtype)
+                                    dtype=self.dtype, eps=_PREDICT_EPS)
 
     def solve_x(self, theta: Tensor, rows: Tensor, mask: Tensor, x0: Tensor | None, lam_rel: float,
                 iterations: int) -> Tensor:
+        """x (*box) fitted to the samples ``mask`` of ``rows`` at theta: ``iterations`` CG steps on
+        ``(E^H E + lam) x = E^H y`` from ``x0`` (zero if None), ``lam = lam_rel`` per sample."""
+        return self.fit(theta, rows, mask, x0, lam_rel, iterations, residual=False)[0]
+
+    def fit(self, theta: Tensor, rows: Tensor, mask: Tensor, x0: Tensor | None, lam_rel: float,
+            iterations: int, residual: bool = True) -> tuple[Tensor, float]:
+        """:meth:`solve_x` and the relative residual :meth:`residual` of its x (NaN without
+        ``residual``), from the same operator: its positions, states and NUFFT plans serve both."""
         with torch.no_grad():
             op = self.operator(theta, rows, mask)
-            rhs = op.adjoint(self.y[:, rows][:, mask])
+            y = self.y[:, rows][:, mask]
+            rhs = op.adjoint(y)
             lam = lam_rel * int(mask.sum())
-            return cg(lambda v: op.normal(v) + lam * v, rhs, x0=x0, max_iterations=iterations,
-                      tolerance=1e-6).x
+            x = cg(lambda v: op.normal(v) + lam * v, rhs, x0=x0, max_iterations=iterations, tolerance=1e-6).x
+            if not residual:
+                return x, math.nan
+            return x, float(((op.forward(x) - y).abs() ** 2).sum() / (y.abs() ** 2).sum())
 
     def jacobian(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int], h: float = 0.05,
                  central: bool = True) -> Tensor:
@@ -487,9 +515,11 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     # the log prepared once: the clock's interpolation runs hundreds of times
     log = PoseLog(torch.as_tensor(log_times_s, dtype=f64), torch.as_tensor(np.asarray(log_poses), dtype=f64))
 
+    motion_cache: dict[str, Any] = {}
+
     def problem(maps: Tensor, dv: Tensor) -> _Problem:
         return _Problem(y, k_nom, times_t, log, X0, float(clock_offset_s), float(reference_time_s), S0,
-                        maps, dv, backend, torch.complex64, poses_t)
+                        maps, dv, backend, torch.complex64, poses_t, motion_cache)
 
     full = problem(maps_full, dv_full)  # the full grid: clock candidates and the held-out check
     x_full_start: Tensor | None = None  # the full grid's x at the chosen clock candidate
@@ -539,9 +569,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             def scan(c: float, p: _Problem = prob, th0: Tensor = theta, m: Tensor = m_tr, xs: Tensor = x_tr) -> float:
                 th = th0.clone()
                 th[0] = float(c)
-                x_s = p.solve_x(th, train, m, xs, lam, _SCAN_ITERATIONS)  # each from the same start
-                with torch.no_grad():
-                    return float(p.residual(th, x_s, train, m))
+                return p.fit(th, train, m, xs, lam, _SCAN_ITERATIONS)[1]  # each from the same start
 
             # every other step first, then the steps beside its three best local minima
             step_u = clock_search_step_s / _SCALE[0]
@@ -569,9 +597,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             m_j = full.in_band(at_theta, train, inside_f[train])  # inside the box at every candidate
             judge = full.one_state(theta, train, m_j)
             for c, th in zip(at, at_theta):
-                x_f = judge.solve_x(th, train, m_j, None, lam, 5)
-                with torch.no_grad():
-                    val = float(judge.residual(th, x_f, train, m_j))
+                x_f, val = judge.fit(th, train, m_j, None, lam, 5)
                 if val < best[0]:
                     best = (val, c, x_f)
             x_full_start = best[2]
@@ -643,9 +669,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
 
             for t in (1.0, 0.5, 0.25, 0.125):
                 cand = torch.clamp(theta + t * step_full, -torch.as_tensor(bounds), torch.as_tensor(bounds))
-                x_c = prob.solve_x(cand, train, m_tr, x_tr, lam, _TRIAL_ITERATIONS)
-                with torch.no_grad():
-                    fc = float(prob.residual(cand, x_c, train, m_tr))
+                x_c, fc = prob.fit(cand, train, m_tr, x_tr, lam, _TRIAL_ITERATIONS)
                 if fc < f0:
                     accepted_step = (cand, x_c, fc)
                     break

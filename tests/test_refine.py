@@ -405,6 +405,46 @@ def test_one_state_gives_every_readout_the_dominant_states_maps() -> None:
                                prob.predict(x, om, phi, torch.ones_like(st)).numpy(), rtol=1e-12)
 
 
+def test_fit_residual_and_the_cached_motion_agree_with_the_direct_ones() -> None:
+    """The scan, the candidates and the line search take the residual of each fit from its own
+    operator (:meth:`_Problem.fit`), and the line search compares it with the autograd one
+    (:meth:`_Problem.residual`): the two must agree. The motion is cached for the last theta
+    without gradient: a new theta must not get a stale one, and a theta with gradient gets
+    its graph."""
+    from scipy.spatial.transform import Rotation
+
+    from mocorecon.motion.states import pose_features
+    from mocorecon.refine import _Problem
+
+    gen = torch.Generator().manual_seed(9)
+    C, N = 2, (8, 8, 6)
+    R, S = N[1] * N[2], N[0]
+    maps = torch.randn(2, C, *N, dtype=torch.complex128, generator=gen)
+    dv = torch.tensor([5.0, 5.0, 6.0], dtype=torch.float64)
+    k = (torch.rand(R, S, 3, dtype=torch.float64, generator=gen) - 0.5) * 2 * math.pi / dv * 0.8
+    times = torch.linspace(0.0, 1.0, R, dtype=torch.float64) + 100.0
+    log_t = torch.tensor([80.0, 87.5 + 0.5, 87.5 + 0.6, 95.0], dtype=torch.float64)
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    poses[2:, :3, :3] = Rotation.from_rotvec(np.radians(8.0) * np.array([0.0, 0.6, 0.8])).as_matrix()
+    poses[2:, :3, 3] = [3.0, 0.0, -2.0]
+    y = torch.randn(C, R, S, dtype=torch.complex128, generator=gen)
+    prob = _Problem(y, k, times, PoseLog(log_t, torch.as_tensor(poses)), torch.eye(4, dtype=torch.float64), 12.5,
+                    100.0, torch.eye(4, dtype=torch.float64), maps, dv, "finufft", torch.complex128)
+    a = torch.tensor([0.3, 0.5, -0.2, 0.1, 0.4, 0.0, -0.3], dtype=torch.float64)
+    b = torch.tensor([-1.0, 0.0, 0.7, 0.0, 0.0, 0.9, 0.2], dtype=torch.float64)
+    prob.state_features = pose_features(torch.stack([prob._motion(a)[0], prob._motion(a)[-1]]), 60.0)
+    rows, mask = torch.arange(R), torch.rand(R, S, generator=gen) > 0.2
+    st = prob.states(b, rows, mask)
+    assert 0 < int(st.sum()) < len(st)  # both states in use
+    x, r = prob.fit(b, rows, mask, None, 1e-3, 3)
+    assert r == pytest.approx(float(prob.residual(b, x, rows, mask)), rel=1e-6)
+    assert 0.0 < r < 1.0
+    for theta in (a, b, a):  # each after the other's cached motion
+        np.testing.assert_array_equal(prob.motion(theta).numpy(), prob._motion(theta).numpy())
+    g = b.clone().requires_grad_(True)
+    assert prob.motion(g).requires_grad
+
+
 def test_scan_vertex_is_the_parabolas_minimum_between_the_neighbours() -> None:
     from mocorecon.refine import scan_vertex
 
