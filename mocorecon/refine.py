@@ -737,6 +737,9 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                   "training_history": history,
                   "reason": (f"accepted: lower held-out residual (z = {z:.1f})" if accepted else
                              "no identifiable direction" if not changed else
+                             # too few readouts to test: the change is below what the image resolves
+                             f"rejected: the refinement moves {len(d)} held-out readout(s) by a tenth of a voxel or "
+                             "more (at least 2 needed for the test); the calibration is kept" if len(d) < 2 else
                              f"rejected: held-out residual not significantly lower (z = {z:.1f} <= {held_out_z:g})")},
         timings_s={**timings, "total_s": time.perf_counter() - t0},
     )

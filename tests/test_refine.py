@@ -274,6 +274,9 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     assert {"accepted", "initial", "refined", "delta", "identifiable", "residual", "timings_s"} <= set(ref)
     assert ref["initial"]["clock_offset_s"] == pytest.approx(12.44)
     assert {"held_out_before", "held_out_after", "held_out_z", "reason"} <= set(ref["residual"])
+    res = ref["residual"]
+    if res["held_out_readouts_tested"] < 2:  # a slow nod: 60 ms moves no readout by a tenth of a voxel
+        assert not ref["accepted"] and "held-out readout(s) by a tenth of a voxel" in res["reason"]
     assert len(ref["identifiable"]) == 1  # the clock
     # with x free (re-solved for every clock) the clock is less certain than at fixed x
     assert ref["identifiable"][0]["std_projected_units"] > ref["identifiable"][0]["std_units"]
