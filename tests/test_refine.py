@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -370,28 +371,42 @@ def test_clock_candidates_take_the_minima_and_a_plateau() -> None:
     assert {2, 8} <= set(got) and len(got) >= 5  # the plateau's ends and points between them
 
 
-def test_one_state_gives_every_readout_the_dominant_states_maps() -> None:
-    """The clock candidates' cheaper model: one set of maps, that of the state most readouts
-    take, for all of them, on the same box; the problem it came from is left as it was."""
+_SMALL_N = (8, 8, 6)
+_SMALL_R = _SMALL_N[1] * _SMALL_N[2]
+
+
+def _two_state_problem(gen: torch.Generator, move_from: float, move_to: float, *, data: bool) -> Any:
+    """A small refinement problem (:class:`mocorecon.refine._Problem`): two sets of random maps
+    (2 coils, grid ``_SMALL_N``, 5 x 5 x 6 mm voxels), random positions inside 80% of the k-space
+    box, ``_SMALL_R`` readouts over 1 s, and a log with one move of 8 deg / 3.6 mm between the
+    fractions ``move_from`` and ``move_to`` of the scan; random data if ``data`` (else zeros)."""
     from scipy.spatial.transform import Rotation
 
-    from mocorecon.motion.states import pose_features
     from mocorecon.refine import _Problem
 
-    gen = torch.Generator().manual_seed(5)
-    C, N = 2, (8, 8, 6)
-    R, S = N[1] * N[2], N[0]
+    C, N, R, S = 2, _SMALL_N, _SMALL_R, _SMALL_N[0]
     maps = torch.randn(2, C, *N, dtype=torch.complex128, generator=gen)
     dv = torch.tensor([5.0, 5.0, 6.0], dtype=torch.float64)
     k = (torch.rand(R, S, 3, dtype=torch.float64, generator=gen) - 0.5) * 2 * math.pi / dv * 0.8
     times = torch.linspace(0.0, 1.0, R, dtype=torch.float64) + 100.0
-    log_t = torch.tensor([80.0, 87.5 + 0.7, 87.5 + 0.75, 95.0], dtype=torch.float64)  # a move 70% in
+    log_t = torch.tensor([80.0, 87.5 + move_from, 87.5 + move_to, 95.0], dtype=torch.float64)
     poses = np.tile(np.eye(4), (4, 1, 1))
     poses[2:, :3, :3] = Rotation.from_rotvec(np.radians(8.0) * np.array([0.0, 0.6, 0.8])).as_matrix()
     poses[2:, :3, 3] = [3.0, 0.0, -2.0]
-    prob = _Problem(torch.zeros(C, R, S, dtype=torch.complex128), k, times, PoseLog(log_t, torch.as_tensor(poses)),
-                    torch.eye(4, dtype=torch.float64), 12.5, 100.0, torch.eye(4, dtype=torch.float64), maps, dv,
-                    "finufft", torch.complex128)
+    y = torch.randn(C, R, S, dtype=torch.complex128, generator=gen) if data else \
+        torch.zeros(C, R, S, dtype=torch.complex128)
+    return _Problem(y, k, times, PoseLog(log_t, torch.as_tensor(poses)), torch.eye(4, dtype=torch.float64), 12.5,
+                    100.0, torch.eye(4, dtype=torch.float64), maps, dv, "finufft", torch.complex128)
+
+
+def test_one_state_gives_every_readout_the_dominant_states_maps() -> None:
+    """The clock candidates' cheaper model: one set of maps, that of the state most readouts
+    take, for all of them, on the same box; the problem it came from is left as it was."""
+    from mocorecon.motion.states import pose_features
+
+    gen = torch.Generator().manual_seed(5)
+    prob = _two_state_problem(gen, 0.7, 0.75, data=False)  # a move 70% in
+    N, R, S = _SMALL_N, _SMALL_R, _SMALL_N[0]
     zero = torch.zeros(7, dtype=torch.float64)
     motion = prob.motion(zero)
     # the moved state first: the dominant one (70% of the readouts) is index 1
@@ -414,25 +429,11 @@ def test_fit_residual_and_the_cached_motion_agree_with_the_direct_ones() -> None
     (:meth:`_Problem.residual`): the two must agree. The motion is cached for the last theta
     without gradient: a new theta must not get a stale one, and a theta with gradient gets
     its graph."""
-    from scipy.spatial.transform import Rotation
-
     from mocorecon.motion.states import pose_features
-    from mocorecon.refine import _Problem
 
     gen = torch.Generator().manual_seed(9)
-    C, N = 2, (8, 8, 6)
-    R, S = N[1] * N[2], N[0]
-    maps = torch.randn(2, C, *N, dtype=torch.complex128, generator=gen)
-    dv = torch.tensor([5.0, 5.0, 6.0], dtype=torch.float64)
-    k = (torch.rand(R, S, 3, dtype=torch.float64, generator=gen) - 0.5) * 2 * math.pi / dv * 0.8
-    times = torch.linspace(0.0, 1.0, R, dtype=torch.float64) + 100.0
-    log_t = torch.tensor([80.0, 87.5 + 0.5, 87.5 + 0.6, 95.0], dtype=torch.float64)
-    poses = np.tile(np.eye(4), (4, 1, 1))
-    poses[2:, :3, :3] = Rotation.from_rotvec(np.radians(8.0) * np.array([0.0, 0.6, 0.8])).as_matrix()
-    poses[2:, :3, 3] = [3.0, 0.0, -2.0]
-    y = torch.randn(C, R, S, dtype=torch.complex128, generator=gen)
-    prob = _Problem(y, k, times, PoseLog(log_t, torch.as_tensor(poses)), torch.eye(4, dtype=torch.float64), 12.5,
-                    100.0, torch.eye(4, dtype=torch.float64), maps, dv, "finufft", torch.complex128)
+    prob = _two_state_problem(gen, 0.5, 0.6, data=True)
+    R, S = _SMALL_R, _SMALL_N[0]
     a = torch.tensor([0.3, 0.5, -0.2, 0.1, 0.4, 0.0, -0.3], dtype=torch.float64)
     b = torch.tensor([-1.0, 0.0, 0.7, 0.0, 0.0, 0.9, 0.2], dtype=torch.float64)
     prob.state_features = pose_features(torch.stack([prob._motion(a)[0], prob._motion(a)[-1]]), 60.0)
