@@ -9,8 +9,10 @@ minutes: 64^3 takes about 4 minutes on 2 cores.
 Printed, for each size:
 
 - ``plain_s``: the recon of the refinement's input without refinement, after a first recon (the
-  reference of the ratio), and ``refined_s`` with ``--refine clock_offset,cross_calibration``:
-  both through the pipeline in this process, warm;
+  reference of the ratio: the mean of that recon timed just before and just after the refined
+  one, ``plain_before_s`` and ``plain_after_s``, so that a machine whose speed drifts does not
+  bias the ratio), and ``refined_s`` with ``--refine clock_offset,cross_calibration``: both
+  through the pipeline in this process, warm;
 - ``ratio``: ``refined_s / plain_s`` (the issue's target: 5);
 - the image against its target (``NRMSE_refined / (1.1 NRMSE_true + 0.005)``, both against the
   motion-free recon: at most 1), the clock's error, the rotation error of the X used, whether the
@@ -63,12 +65,13 @@ def main(argv: list[str] | None = None) -> int:
         for n in args.size:
             print(f"{n}^3 ...", file=sys.stderr, flush=True)
             results[f"{n}^3"] = run_case(n, args.seed, root)
-    head = (f"{'size':>6} {'plain_s':>8} {'refined_s':>9} {'ratio':>6} {'image/target':>12} {'clock_ms':>8} "
-            f"{'X_deg':>6} {'accepted':>8}")
+    head = (f"{'size':>6} {'plain_s':>8} {'(before':>7} {'after)':>7} {'refined_s':>9} {'ratio':>6} "
+            f"{'image/target':>12} {'clock_ms':>8} {'X_deg':>6} {'accepted':>8}")
     print(head)
     print("-" * len(head))
     for name, m in results.items():
-        print(f"{name:>6} {m['plain_s']:>8.2f} {m['refined_s']:>9.2f} {m['time_ratio']:>6.2f} "
+        print(f"{name:>6} {m['plain_s']:>8.2f} {m['plain_before_s']:>7.2f} {m['plain_after_s']:>7.2f} "
+              f"{m['refined_s']:>9.2f} {m['time_ratio']:>6.2f} "
               f"{m['refined_over_target']:>12.3f} {m['clock_error_ms']:>8.2f} {m['rotation_error_deg']:>6.2f} "
               f"{'no' if m['rejected'] else 'yes':>8}")
     print("\nrefinement stages (s):")

@@ -62,7 +62,9 @@ class Scenario:
         ``refined_over_target`` (``NRMSE_refined / (1.1 NRMSE_true + 0.005)``, both against the
         motion-free recon), ``clock_error_ms``, ``rotation_error_deg`` (of X), ``rejected``
         (1 when the held-out check refused the result) and ``time_ratio`` (the refined
-        recon's time over the plain recon's of the same input, both after a first recon).
+        recon's time over the plain recon's of the same input, both after a first recon; the
+        plain one timed just before and just after the refined one, and their mean taken, so
+        that a machine whose speed drifts does not bias the ratio).
     modes : tuple of str
         ``coil_mode`` values reconstructed (``auto`` is the judged one).
     recon : dict
@@ -325,11 +327,15 @@ def _refine_scenario(sc: Scenario, d: Path, sim: Any, metrics: dict[str, float])
     metrics["first_plain_s"] = time.perf_counter() - t0  # includes the NUFFT's first-use costs
     t0 = time.perf_counter()  # the plain recon of the refinement's input, warm: the time's reference
     un, _, _ = _recon(sim.config, d / "wrong_calibration.nii.gz", **wrong, **sc.recon)
-    metrics["plain_s"] = time.perf_counter() - t0
+    metrics["plain_before_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     img, _, stats = _recon(sim.config, d / "refined.nii.gz", **wrong, refine=["clock_offset", "cross_calibration"],
                            **sc.recon)
     metrics["refined_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()  # the same plain recon again: the reference brackets the refined recon
+    _recon(sim.config, d / "wrong_calibration_again.nii.gz", **wrong, **sc.recon)
+    metrics["plain_after_s"] = time.perf_counter() - t0
+    metrics["plain_s"] = 0.5 * (metrics["plain_before_s"] + metrics["plain_after_s"])
     metrics["time_ratio"] = metrics["refined_s"] / max(metrics["plain_s"], 1e-9)
     truth, _ = _load(sim.truth)
     metrics["true_vs_mf"] = nrmse(true, mf)
