@@ -293,12 +293,16 @@ class _Problem:
                 mask = mask & grid_box_mask(k / (1 + _BAND_SLACK), self.dv)
         return mask
 
+    @staticmethod
+    def relative(pred: Tensor, y: Tensor) -> Tensor:
+        """``||pred - y||^2 / ||y||^2`` (dimensionless) of predictions and data (C, K)."""
+        return ((pred - y).abs() ** 2).sum() / (y.abs() ** 2).sum()
+
     def residual(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor) -> Tensor:
         """``||E(theta) x - y||^2 / ||y||^2`` over the samples ``mask`` (r, S) of ``rows``."""
         om, phi = self.positions(theta, rows, mask)
         pred = self.predict(x, om, phi, self.states(theta, rows, mask))
-        y = self.y[:, rows][:, mask]
-        return ((pred - y).abs() ** 2).sum() / (y.abs() ** 2).sum()
+        return self.relative(pred, self.y[:, rows][:, mask])
 
     def residual_per_readout(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor) -> Tensor:
         """``sum |E(theta) x - y|^2`` of each readout of ``rows`` (r,), over its samples ``mask``,
@@ -335,7 +339,7 @@ class _Problem:
             x = cg(lambda v: op.normal(v) + lam * v, rhs, x0=x0, max_iterations=iterations, tolerance=1e-6).x
             if not residual:
                 return x, math.nan
-            return x, float(((op.forward(x) - y).abs() ** 2).sum() / (y.abs() ** 2).sum())
+            return x, float(self.relative(op.forward(x), y))
 
     def jacobian(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int], h: float = 0.05,
                  central: bool = True) -> Tensor:

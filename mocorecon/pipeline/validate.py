@@ -332,8 +332,8 @@ def _refine_scenario(sc: Scenario, d: Path, sim: Any, metrics: dict[str, float])
     img, _, stats = _recon(sim.config, d / "refined.nii.gz", **wrong, refine=["clock_offset", "cross_calibration"],
                            **sc.recon)
     metrics["refined_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()  # the same plain recon again: the reference brackets the refined recon
-    _recon(sim.config, d / "wrong_calibration_again.nii.gz", **wrong, **sc.recon)
+    t0 = time.perf_counter()  # the same plain recon again (the same output): the reference brackets the refined recon
+    _recon(sim.config, d / "wrong_calibration.nii.gz", **wrong, **sc.recon)
     metrics["plain_after_s"] = time.perf_counter() - t0
     metrics["plain_s"] = 0.5 * (metrics["plain_before_s"] + metrics["plain_after_s"])
     metrics["time_ratio"] = metrics["refined_s"] / max(metrics["plain_s"], 1e-9)
