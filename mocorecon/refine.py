@@ -427,6 +427,61 @@ def clock_candidates(values: np.ndarray, best: int = 3, plateau: int = 5) -> lis
     return out + [int(i) for i in picks if int(i) not in out]
 
 
+def _clock_displacement_mm(prob: _Problem, theta: Tensor, rows: Tensor, clocks: np.ndarray) -> Tensor:
+    """The largest displacement (mm, at 60 mm from the centre) of each of ``rows`` (r,) from its
+    motion at theta, over the clocks ``clocks`` (scaled units) with the rest of theta held."""
+    with torch.no_grad():
+        inv = torch.linalg.inv(prob.motion(theta)[rows])
+        out = torch.zeros(len(rows), dtype=torch.float64)
+        for c in clocks:
+            th = theta.clone()
+            th[0] = float(c)
+            rel = prob.motion(th)[rows] @ inv
+            out = torch.maximum(out, torch.linalg.vector_norm(pose_features(rel, 60.0), dim=1))
+    return out
+
+
+def _anchored_scan(prob: _Problem, theta: Tensor, rows: Tensor, mask: Tensor, clocks: np.ndarray, lam: float,
+                   dv: Tensor) -> Any:
+    """The clock scan on the full grid when the coarse grid cannot see the clock: ``x`` fitted
+    once (:data:`_HELD_OUT_ITERATIONS` CG iterations from zero, samples ``mask`` of ``rows``) to
+    the readouts whose motion no clock of ``clocks`` (every clock the scan may take, scaled
+    units) moves by a hundredth of a voxel, then, at each clock, the relative residual of the others
+    at that fixed ``x`` (one prediction, no fit). Returns ``scan(clock) -> residual``.
+
+    Variable projection (re-fitting ``x`` at every clock, as on the coarse grid) would cost a
+    full-grid fit per clock. Held out of the fit, the clock-sensitive readouts cannot bias it
+    towards the clock it was fitted at (fitted to every readout, ``x`` makes the fixed-``x``
+    residual lowest at that clock: measured on the validation case)."""
+    moved = _clock_displacement_mm(prob, theta, rows, clocks) >= 0.01 * float(dv.min())
+    thetas = [torch.cat([theta.new_tensor([float(c)]), theta[1:]]) for c in clocks]
+    m_fit = prob.in_band([theta], rows, mask & ~moved[:, None])
+    x = prob.solve_x(theta, rows, m_fit, None, lam, _HELD_OUT_ITERATIONS)
+    sens = rows[moved]
+    m_s = prob.in_band(thetas, sens, mask[moved])
+
+    def scan(c: float) -> float:
+        th = theta.clone()
+        th[0] = float(c)
+        with torch.no_grad():
+            return float(prob.residual(th, x, sens, m_s))
+
+    return scan
+
+
+def _clock_on_full_grid(prob: _Problem, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, lam: float,
+                        identifiable_std: float) -> dict[str, Any]:
+    """The clock's identifiability (the sidecar's ``identifiable`` entry) on the full grid at
+    theta, with ``x`` fitted there: its fixed-``x`` and projected uncertainty (scaled units)."""
+    J = prob.jacobian(theta, x, rows, mask, [0])
+    H = float(prob.gauss_newton(J, rows, mask)[0, 0])
+    sigma2 = float(prob.residual(theta, x, rows, mask)) / max(int(mask.sum()) * prob.y.shape[0], 1)
+    std = math.sqrt(2 * sigma2 / max(H, 1e-300))
+    Hp = float(prob.reduced_curvature(theta, x, rows, mask, [0], lam, J=J)[0, 0]) if std < identifiable_std else 0.0
+    return {"direction": dict(zip(_NAMES, [1.0] + [0.0] * 6)), "curvature": H, "std_units": std,
+            "std_projected_units": math.sqrt(2 * sigma2 / max(Hp, 1e-300)), "grid": "full"}
+
+
 def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_times_s: Any, log_poses: Any,
                        cross_calibration: Any, clock_offset_s: float, reference_time_s: float,
                        logical_from_patient: Any, coil_maps: Any, voxel_size_mm: Any, *,
@@ -563,10 +618,22 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             if progress is not None:
                 progress(f"refine: {int(keep.sum())} of {len(free)} directions identifiable")
         assert basis is not None
-        if basis.shape[1] == 0:
+        # The clock can be flat at the start on the coarse grid and still matter: a small change
+        # of it moves only the readouts acquired during the moves, and where those all lie
+        # outside the coarse grid's central k-space it sees none of them (measured at 96^3: the
+        # clock's curvature there was exactly 0, the clock was left 100 ms off and the image
+        # missed its target). The scan is then run all the same, if a clock within the bounds
+        # moves some training readouts by a tenth of a voxel, and the clock is judged on the
+        # full grid at the scan's choice (:func:`_clock_on_full_grid`).
+        clock_in_basis = basis.shape[1] > 0 and bool(abs(basis[0]).max() > 0.5)
+        # (at least 2 training readouts moved by a tenth of a voxel: the held-out test's rule)
+        clock_flat = (stage == 0 and "clock_offset" in refine and not clock_in_basis and int((_clock_displacement_mm(
+            full, theta, train, np.arange(-bounds[0], bounds[0] + 1e-9, 2 * clock_search_step_s / _SCALE[0]))
+            >= _HELD_OUT_MOVED_VOXELS * float(dv_full.min())).sum()) >= 2)
+        if basis.shape[1] == 0 and not clock_flat:
             break
         lap(f"stage{stage + 1}_setup_s")
-        if stage == 0 and "clock_offset" in refine and abs(basis[0]).max() > 0.5:
+        if stage == 0 and "clock_offset" in refine and (clock_in_basis or clock_flat):
             # The residual is not convex in the clock (a move lasting 0.1 s makes bumps of that
             # width): scan it on the coarse grid, then judge its best local minima on the full
             # grid (the coarse grid keeps only the central k-space, where moves show less).
@@ -578,6 +645,9 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             # every other step first, then the steps beside its three best local minima
             step_u = clock_search_step_s / _SCALE[0]
             c2 = np.arange(-bounds[0], bounds[0] + 1e-9, 2 * step_u)
+            if clock_flat:
+                every = np.arange(-bounds[0], bounds[0] + 1e-9, step_u)  # every clock the scan may take
+                scan = _anchored_scan(full, theta, train, inside_f[train], every, lam, dv_full)
             v2 = np.array([scan(c) for c in c2])
             found: dict[float, float] = {float(c2[i]): float(v2[i]) for i in range(len(v2))}
             for i in _lowest_minima(v2, 3):
@@ -612,6 +682,16 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                             "step_s": clock_search_step_s,
                             "scan_corrections_s": [float(c) * _SCALE[0] for c in cs],
                             "scan_residuals": [float(r) for r in v]}
+            if clock_flat:  # identifiable on the full grid at the scan's choice, or left at its start
+                entry = _clock_on_full_grid(judge, theta, x_full_start, train, m_j, lam, identifiable_std)
+                clock_search["full_grid_std_units"] = entry["std_units"]
+                if entry["std_units"] < identifiable_std:
+                    identifiable.append(entry)
+                    basis = np.concatenate([basis, np.eye(7)[:, :1]], axis=1)  # basis[0] was 0: orthonormal
+                else:
+                    theta[0] = theta0[0]
+                    x_full_start = None
+                    clock_search["best_correction_s"] = 0.0
             x_tr = prob.solve_x(theta, train, m_tr, x_tr, lam, 10)
             if progress is not None:
                 progress(f"refine: clock search: best correction {best[1] * _SCALE[0] * 1e3:+.1f} ms "
@@ -633,6 +713,8 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         if factor > 1:
             no_t = basis.copy()
             no_t[4:] = 0.0
+            if clock_flat:  # the coarse grid cannot see the clock
+                no_t[0] = 0.0
             u, sv, _ = np.linalg.svd(no_t, full_matrices=False)
             sub = u[:, sv > 1e-6]  # orthonormal, in the identifiable subspace's clock and rotation
         if sub.shape[1] == 0:  # the clock and X's rotation not identifiable: the full grid only

@@ -296,6 +296,28 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     assert np.allclose(np.loadtxt(xr), np.loadtxt(data / "xcal.txt"), atol=1e-9)
 
 
+def test_refinement_finds_a_clock_the_coarse_grid_cannot_see(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """Three sudden moves whose 0.1 s ramps fall on readouts outside the coarse grid's central
+    k-space (24x24x16 at TR 20 ms; so it was at 96^3 on the validation case): at the start the
+    clock's curvature on the coarse grid is 0, and before, the refinement found "no identifiable
+    direction" and left the clock 100 ms off. The clock is now scanned on the full grid (x fitted
+    to the readouts no clock of the scan moves, the others' residual at that x) and judged there."""
+    data = tmp_path / "d"
+    simulate(data, matrix=(24, 24, 16), tr_s=0.02, n_coils=4, seed=1, motion="sudden", max_rotation_deg=12.0,
+             max_translation_mm=8.0, fov_mm=(220.0, 220.0, 220.0))
+    out = tmp_path / "o.nii.gz"
+    assert main(_recon(data, out, "--refine", "clock_offset", "--clock-offset", "12.4")) == 0  # truth: 12.5
+    capsys.readouterr()
+    ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
+    scan = ref["clock_search"]
+    assert scan["full_grid_std_units"] < 0.5  # identifiable on the full grid at the scan's choice
+    assert abs(scan["best_correction_s"] - 0.1) <= 0.02 + 1e-9
+    assert [e["grid"] for e in ref["identifiable"]] == ["full"]
+    assert ref["identifiable"][0]["direction"]["clock_offset_s"] == 1.0
+    assert ref["accepted"] and ref["refined"]["clock_offset_s"] == pytest.approx(12.5, abs=0.01)
+
+
 def test_resume_rewrites_a_missing_refined_calibration(still: Path, tmp_path: Path,
                                                        capsys: pytest.CaptureFixture[str]) -> None:
     from mocorecon.io.outputs import up_to_date
