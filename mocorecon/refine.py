@@ -32,6 +32,16 @@ phase; the NUFFT's derivative in its sample positions is
   are Gauss-Newton with the curvature at fixed ``x`` (``2 Re J^H J``, ``J`` by forward differences of the
   prediction), corrected by BFGS updates from the projected gradients (the fixed-``x``
   curvature overstates the projected problem's, so plain steps fall short).
+- **A clock the coarse grid cannot see**: a small change of the clock moves only the readouts
+  acquired during the moves; where those all lie outside the coarse grid's central k-space, the
+  clock's curvature there is 0 at the start (measured at 96^3 on the validation case: the clock
+  was left 100 ms off). If a clock within the bounds moves training readouts by a tenth of a
+  voxel all the same, the scan runs on the full grid instead, without a fit per clock
+  (:func:`_anchored_scan`: ``x`` fitted once to the readouts that no clock of the scan moves,
+  then the others' residual at that ``x``); its candidates are judged as above and the clock's
+  identifiability is checked on the full grid at the choice (:func:`_clock_on_full_grid`; the
+  sidecar's ``clock_search.full_grid_std_units`` and an ``identifiable`` entry with ``grid:
+  full``), or the clock is left at its start. The coarse steps leave that clock alone.
 - **Samples inside the grid**: each stage fits the samples whose positions at its start lie
   inside the grid's k-space box, with 2% slack (:meth:`_Problem.in_band`; the recon keeps those
   inside the box); the clock candidates, those inside at every candidate; the held-out check,
@@ -685,16 +695,17 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             if clock_flat:  # identifiable on the full grid at the scan's choice, or left at its start
                 entry = _clock_on_full_grid(judge, theta, x_full_start, train, m_j, lam, identifiable_std)
                 clock_search["full_grid_std_units"] = entry["std_units"]
-                if entry["std_units"] < identifiable_std:
+                e0 = np.eye(7)[:, 0] - basis @ basis[0]  # the clock, orthogonal to the directions kept
+                if entry["std_units"] < identifiable_std and np.linalg.norm(e0) > 0.5:
                     identifiable.append(entry)
-                    basis = np.concatenate([basis, np.eye(7)[:, :1]], axis=1)  # basis[0] was 0: orthonormal
+                    basis = np.concatenate([basis, (e0 / np.linalg.norm(e0))[:, None]], axis=1)
                 else:
                     theta[0] = theta0[0]
                     x_full_start = None
                     clock_search["best_correction_s"] = 0.0
             x_tr = prob.solve_x(theta, train, m_tr, x_tr, lam, 10)
             if progress is not None:
-                progress(f"refine: clock search: best correction {best[1] * _SCALE[0] * 1e3:+.1f} ms "
+                progress(f"refine: clock search: best correction {clock_search['best_correction_s'] * 1e3:+.1f} ms "
                          f"(candidates {', '.join(f'{c * _SCALE[0] * 1e3:+.0f}' for c in at)} ms)")
             lap("clock_search_s")
         # Gauss-Newton in the identifiable subspace (variable projection: x re-solved at every
