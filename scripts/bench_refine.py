@@ -4,7 +4,7 @@ The case is the ``refinement`` scenario of ``mocorecon validate`` (three sudden 
 12 deg / 8 mm, 6 scanner-fixed coils, X given 3 deg / 3 mm off about an oblique axis and the
 clock 100 ms off; ``mocorecon.sim`` makes the data) at the matrix asked for, run through the same
 code as the suite (``_refine_scenario``). It is not in the suite above 48^3 because it takes
-minutes: 64^3 takes about 4 minutes on 2 cores.
+minutes: 64^3 takes about 4 minutes on 2 cores, 96^3 12-14 minutes.
 
 Printed, for each size:
 
