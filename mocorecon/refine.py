@@ -82,6 +82,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -314,6 +315,11 @@ class _Problem:
         pred = self.predict(x, om, phi, self.states(theta, rows, mask))
         return self.relative(pred, self.y[:, rows][:, mask])
 
+    def noise_variance(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor) -> float:
+        """The relative residual per sample and coil (:meth:`residual` over their count): the
+        noise variance, in units of ``||y||^2``, that the uncertainties scale with."""
+        return float(self.residual(theta, x, rows, mask)) / max(int(mask.sum()) * self.y.shape[0], 1)
+
     def residual_per_readout(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor) -> Tensor:
         """``sum |E(theta) x - y|^2`` of each readout of ``rows`` (r,), over its samples ``mask``,
         in the units of ``y``."""
@@ -437,27 +443,33 @@ def clock_candidates(values: np.ndarray, best: int = 3, plateau: int = 5) -> lis
     return out + [int(i) for i in picks if int(i) not in out]
 
 
+def _displacement_mm(B: Tensor, B_ref: Tensor) -> Tensor:
+    """How far (mm, at 60 mm from the centre) the logical-frame motions ``B`` (r, 4, 4) move
+    each readout from ``B_ref`` (r, 4, 4): the pose features of ``B B_ref^-1``."""
+    return torch.linalg.vector_norm(pose_features(B @ torch.linalg.inv(B_ref), 60.0), dim=1)
+
+
 def _clock_displacement_mm(prob: _Problem, theta: Tensor, rows: Tensor, clocks: np.ndarray) -> Tensor:
     """The largest displacement (mm, at 60 mm from the centre) of each of ``rows`` (r,) from its
     motion at theta, over the clocks ``clocks`` (scaled units) with the rest of theta held."""
     with torch.no_grad():
-        inv = torch.linalg.inv(prob.motion(theta)[rows])
+        ref = prob.motion(theta)[rows].clone()
         out = torch.zeros(len(rows), dtype=torch.float64)
         for c in clocks:
             th = theta.clone()
             th[0] = float(c)
-            rel = prob.motion(th)[rows] @ inv
-            out = torch.maximum(out, torch.linalg.vector_norm(pose_features(rel, 60.0), dim=1))
+            out = torch.maximum(out, _displacement_mm(prob.motion(th)[rows], ref))
     return out
 
 
 def _anchored_scan(prob: _Problem, theta: Tensor, rows: Tensor, mask: Tensor, clocks: np.ndarray, lam: float,
-                   dv: Tensor) -> Any:
+                   dv: Tensor) -> Callable[[float], float]:
     """The clock scan on the full grid when the coarse grid cannot see the clock: ``x`` fitted
-    once (:data:`_HELD_OUT_ITERATIONS` CG iterations from zero, samples ``mask`` of ``rows``) to
+    once (:data:`_HELD_OUT_ITERATIONS` CG iterations from zero, samples ``mask`` (r, S) of ``rows``) to
     the readouts whose motion no clock of ``clocks`` (every clock the scan may take, scaled
     units) moves by a hundredth of a voxel, then, at each clock, the relative residual of the others
-    at that fixed ``x`` (one prediction, no fit). Returns ``scan(clock) -> residual``.
+    at that fixed ``x`` (one prediction, no fit); ``dv`` (3,) mm. Returns ``scan(clock) ->
+    residual`` (clock in scaled units).
 
     Variable projection (re-fitting ``x`` at every clock, as on the coarse grid) would cost a
     full-grid fit per clock. Held out of the fit, the clock-sensitive readouts cannot bias it
@@ -485,7 +497,7 @@ def _clock_on_full_grid(prob: _Problem, theta: Tensor, x: Tensor, rows: Tensor, 
     theta, with ``x`` fitted there: its fixed-``x`` and projected uncertainty (scaled units)."""
     J = prob.jacobian(theta, x, rows, mask, [0])
     H = float(prob.gauss_newton(J, rows, mask)[0, 0])
-    sigma2 = float(prob.residual(theta, x, rows, mask)) / max(int(mask.sum()) * prob.y.shape[0], 1)
+    sigma2 = prob.noise_variance(theta, x, rows, mask)
     std = math.sqrt(2 * sigma2 / max(H, 1e-300))
     Hp = float(prob.reduced_curvature(theta, x, rows, mask, [0], lam, J=J)[0, 0]) if std < identifiable_std else 0.0
     return {"direction": dict(zip(_NAMES, [1.0] + [0.0] * 6)), "curvature": H, "std_units": std,
@@ -611,7 +623,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             free = free_all
             J0 = prob.jacobian(theta, x_tr, train, m_tr, free) if free else None
             H = prob.gauss_newton(J0, train, m_tr) if J0 is not None else np.zeros((0, 0))
-            sigma2 = float(prob.residual(theta, x_tr, train, m_tr)) / max(int(m_tr.sum()) * y.shape[0], 1)
+            sigma2 = prob.noise_variance(theta, x_tr, train, m_tr)
             evals, evecs = np.linalg.eigh(H) if free else (np.zeros(0), np.zeros((0, 0)))
             std = np.sqrt(2 * sigma2 / np.clip(evals, 1e-300, None))
             keep = std < identifiable_std
@@ -637,9 +649,11 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         # full grid at the scan's choice (:func:`_clock_on_full_grid`).
         clock_in_basis = basis.shape[1] > 0 and bool(abs(basis[0]).max() > 0.5)
         # (at least 2 training readouts moved by a tenth of a voxel: the held-out test's rule)
-        clock_flat = (stage == 0 and "clock_offset" in refine and not clock_in_basis and int((_clock_displacement_mm(
-            full, theta, train, np.arange(-bounds[0], bounds[0] + 1e-9, 2 * clock_search_step_s / _SCALE[0]))
-            >= _HELD_OUT_MOVED_VOXELS * float(dv_full.min())).sum()) >= 2)
+        clock_flat = False
+        if stage == 0 and "clock_offset" in refine and not clock_in_basis:
+            scan_clocks = np.arange(-bounds[0], bounds[0] + 1e-9, 2 * clock_search_step_s / _SCALE[0])
+            reach_mm = _clock_displacement_mm(full, theta, train, scan_clocks)
+            clock_flat = int((reach_mm >= _HELD_OUT_MOVED_VOXELS * float(dv_full.min())).sum()) >= 2
         if basis.shape[1] == 0 and not clock_flat:
             break
         lap(f"stage{stage + 1}_setup_s")
@@ -805,8 +819,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     # (a clock fix changes only the readouts during and near the moves); the others add the
     # scatter of two fits of x and nothing else, so the test is over the changed ones.
     with torch.no_grad():
-        rel = prob_f.motion(theta)[hold] @ torch.linalg.inv(prob_f.motion(theta0)[hold])
-        moved = torch.linalg.vector_norm(pose_features(rel, 60.0), dim=1).numpy()  # mm
+        moved = _displacement_mm(prob_f.motion(theta)[hold], prob_f.motion(theta0)[hold]).numpy()
     changed_rows = moved >= _HELD_OUT_MOVED_VOXELS * float(dv_full.min())
     # Per readout, the log of the ratio of its residuals: scale-free, so the few readouts at the
     # k-space centre (most of the energy) do not set the scatter alone.
