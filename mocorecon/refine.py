@@ -494,7 +494,8 @@ def _anchored_scan(prob: _Problem, theta: Tensor, rows: Tensor, mask: Tensor, cl
 def _clock_on_full_grid(prob: _Problem, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, lam: float,
                         identifiable_std: float) -> dict[str, Any]:
     """The clock's identifiability (the sidecar's ``identifiable`` entry) on the full grid at
-    theta, with ``x`` fitted there: its fixed-``x`` and projected uncertainty (scaled units)."""
+    theta, with ``x`` fitted there: its fixed-``x`` and projected uncertainty (scaled units) along
+    the clock alone (``direction``; the caller records the direction it refines)."""
     J = prob.jacobian(theta, x, rows, mask, [0])
     H = float(prob.gauss_newton(J, rows, mask)[0, 0])
     sigma2 = prob.noise_variance(theta, x, rows, mask)
@@ -711,8 +712,10 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 clock_search["full_grid_std_units"] = entry["std_units"]
                 e0 = np.eye(7)[:, 0] - basis @ basis[0]  # the clock, orthogonal to the directions kept
                 if entry["std_units"] < identifiable_std and np.linalg.norm(e0) > 0.5:
-                    identifiable.append(entry)
-                    basis = np.concatenate([basis, (e0 / np.linalg.norm(e0))[:, None]], axis=1)
+                    e0 = e0 / np.linalg.norm(e0)
+                    # the entry records the direction refined: the orthogonalised clock
+                    identifiable.append({**entry, "direction": dict(zip(_NAMES, np.round(e0, 4).tolist()))})
+                    basis = np.concatenate([basis, e0[:, None]], axis=1)
                 else:
                     theta[0] = theta0[0]
                     x_full_start = None
