@@ -196,6 +196,26 @@ def test_motion_states_two_positions() -> None:
     np.testing.assert_allclose(st.motion[int(st.index[-1])][:3, :3].numpy(), R, atol=1e-9)
 
 
+def test_motion_states_sudden_moves_keep_every_hold() -> None:
+    """Three sudden moves (the simulator's ``sudden`` profile: 12 deg / 8 mm, each ramping within
+    0.1 s, 1024 readouts 10 ms apart): every hold gets its own state. A farthest-point start
+    from any readout put one centre on 3 readouts of a ramp and merged two holds 6 deg apart
+    (the validation case at the true calibration: 517 readouts in one state)."""
+    from mocorecon.sim.simulate import patient_motion_profile
+
+    t = 100.0 + 0.01 * np.arange(1024)
+    A = patient_motion_profile("sudden", t, scan_start_s=t[0], scan_end_s=t[-1], fov_centre_mm=np.zeros(3),
+                               max_rotation_deg=12.0, max_translation_mm=8.0)
+    st = motion_states(torch.from_numpy(A), max_states=4, tolerance_mm=2.0)
+    assert st.motion.shape[0] == 4
+    assert int(st.counts.min()) > 200, st.counts.tolist()
+    # the readouts of each hold (a quarter of the scan, away from the ramps) share one state
+    for q in range(4):
+        hold = st.index[q * 256 + 20:(q + 1) * 256 - 20]
+        assert torch.equal(hold, hold[:1].expand_as(hold)), q
+    assert len({int(st.index[q * 256 + 128]) for q in range(4)}) == 4
+
+
 def test_resample_maps_matches_analytic_coils() -> None:
     N, fov = 32, 200.0
     dv = fov / N

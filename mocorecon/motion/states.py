@@ -62,34 +62,67 @@ def pose_features(B: Tensor, radius_mm: float) -> Tensor:
     return torch.cat([B[:, :3, 3], radius_mm * rotvec], dim=1)
 
 
-def _kmeans(f: Tensor, k: int, iterations: int) -> tuple[Tensor, Tensor]:
-    """Deterministic k-means on features (R, F): farthest-point initialisation from the point
-    nearest to the median, then Lloyd iterations with per-cluster medians. Returns the index
-    per point (R,) and the representative point of each cluster (k,) (nearest to its centre)."""
+def _farthest_point_centres(f: Tensor, k: int, min_neighbours: int, radius: float,
+                            candidates: int = 256) -> Tensor:
+    """``k`` initial centres (k, F): the point nearest to the median, then repeatedly the point
+    farthest from the centres so far. With ``min_neighbours > 1``, only a point with at least
+    that many points within ``radius`` qualifies (of the ``candidates`` farthest, the first
+    that does; else the farthest): a readout acquired during a sudden move is far from every
+    hold's pose but has few neighbours, and a centre there leaves two holds in one state."""
     med = f.median(dim=0).values
-    first = torch.cdist(f, med[None])[:, 0].argmin()
-    centers = f[first][None]
+    centres = f[torch.cdist(f, med[None])[:, 0].argmin()][None]
     for _ in range(1, k):
-        d = torch.cdist(f, centers).min(dim=1).values
-        centers = torch.cat([centers, f[d.argmax()][None]], dim=0)
+        d = torch.cdist(f, centres).min(dim=1).values
+        pick = int(d.argmax())
+        if min_neighbours > 1:
+            for i in torch.argsort(d, descending=True)[:candidates].tolist():
+                if int((torch.linalg.vector_norm(f - f[i], dim=1) <= radius).sum()) >= min_neighbours:
+                    pick = i
+                    break
+        centres = torch.cat([centres, f[pick][None]], dim=0)
+    return centres
+
+
+def _lloyd(f: Tensor, centres: Tensor, iterations: int) -> tuple[Tensor, Tensor]:
+    """Lloyd iterations with per-cluster medians from ``centres`` (k, F), then every centre
+    snapped to its nearest member (a pose a readout has) and the points re-assigned. Returns the
+    index per point (R,) and the representative point of each cluster (k,)."""
+    k = centres.shape[0]
     for _ in range(iterations if k > 1 else 0):
-        idx = torch.cdist(f, centers).argmin(dim=1)
-        new = torch.stack([f[idx == j].median(dim=0).values if (idx == j).any() else centers[j]
+        idx = torch.cdist(f, centres).argmin(dim=1)
+        new = torch.stack([f[idx == j].median(dim=0).values if (idx == j).any() else centres[j]
                            for j in range(k)])
-        if torch.equal(new, centers):
+        if torch.equal(new, centres):
             break
-        centers = new
-    # snap every centre to its nearest member (a pose a readout has), then re-assign
-    idx = torch.cdist(f, centers).argmin(dim=1)
+        centres = new
+    idx = torch.cdist(f, centres).argmin(dim=1)
     reps = []
     for j in range(k):
         members = torch.nonzero(idx == j)[:, 0]
         if members.numel() == 0:
             continue
-        reps.append(members[torch.cdist(f[members], centers[j][None])[:, 0].argmin()])
+        reps.append(members[torch.cdist(f[members], centres[j][None])[:, 0].argmin()])
     rep = torch.stack(reps)
     idx = torch.cdist(f, f[rep]).argmin(dim=1)
     return idx, rep
+
+
+def _kmeans(f: Tensor, k: int, iterations: int, tolerance: float = 2.0) -> tuple[Tensor, Tensor]:
+    """Deterministic k-medians on features (R, F), from two farthest-point initialisations
+    (:func:`_farthest_point_centres`: any point, and only points with neighbours within
+    ``tolerance``), keeping the one whose points lie nearest their representatives in sum.
+    Measured on a sudden-move case (4 holds, 36 of 1024 readouts during the ramps): from any
+    point, one centre fell on 3 ramp readouts and two holds 6 deg apart shared a state.
+    Returns the index per point (R,) and the representative point of each cluster (k,)."""
+    best: tuple[float, Tensor, Tensor] | None = None
+    dense = max(5, (f.shape[0] + 20 * k - 1) // (20 * k))  # 5% of a state's share
+    for min_neighbours in (1, dense):
+        idx, rep = _lloyd(f, _farthest_point_centres(f, k, min_neighbours, tolerance), iterations)
+        cost = float(torch.linalg.vector_norm(f - f[rep][idx], dim=1).sum())
+        if best is None or cost < best[0] - 1e-9 * max(cost, 1.0):
+            best = (cost, idx, rep)
+    assert best is not None
+    return best[1], best[2]
 
 
 def motion_states(motion: Tensor, *, max_states: int = 4, tolerance_mm: float = 2.0,
@@ -122,7 +155,7 @@ def motion_states(motion: Tensor, *, max_states: int = 4, tolerance_mm: float = 
     ks = [min(n_states, R)] if n_states else list(range(1, min(max_states, R) + 1))
     best = None
     for k in ks:
-        idx, rep = _kmeans(f, k, iterations)
+        idx, rep = _kmeans(f, k, iterations, tolerance_mm)
         spread = float(torch.linalg.vector_norm(f - f[rep][idx], dim=1).max())
         best = (idx, rep, spread)
         if spread <= tolerance_mm:
