@@ -47,6 +47,7 @@ from .errors import ConfigError, InputError
 from .kspace.augmented import augment_kspace, grid_box_mask, to_rad_per_voxel
 from .kspace.density import radial_dimensions, radial_ramp, spoke_direction_weights, spoke_spacing
 from .memory import espirit_chunk_voxels
+from .motion.states import pose_features
 from .operators.cartesian import CartesianSenseOp, grid_samples
 from .operators.encoding import EncodingOperator
 from .operators.nufft import fast_options, resolve_backend
@@ -108,6 +109,13 @@ class ReconOptions:
         Use the Toeplitz normal operator (else a NUFFT pair per iteration).
     calibration_size : int
         Width (in recon k-space lines) of the central region used to estimate coil maps.
+    pose_windows : bool
+        Under motion, when the readouts near the calibration pose do not fully sample a
+        calibration region: ESPIRiT from every readout in the calibration windows whose samples
+        share one pose (within a tenth of a voxel; :func:`mocorecon.coils.espirit.consistent_windows`)
+        before Walsh on the motion-blurred data. Measured on the refinement's validation case
+        (three sudden moves, 32^3): the maps' mean subspace error against the simulator's 0.0046
+        -> 0.0019, the true-calibration recon 0.0536 -> 0.0518 against the motion-free one.
     density_compensation : str
         ``auto`` (none for Cartesian data, rotated or not; the analytic ramp for radial
         trajectories; Pipe-Menon weights for other non-Cartesian ones), ``none``,
@@ -141,6 +149,7 @@ class ReconOptions:
     state_radius_mm: float = 60.0
     toeplitz: bool = True
     calibration_size: int = 24
+    pose_windows: bool = True
     density_compensation: str = "auto"
     preconditioner: str = "none"
     coil_chunk: int = 8
@@ -408,6 +417,20 @@ def reconstruct_samples(
                 est.info["calibration_readouts"] = "near the calibration pose"
             except ValueError:
                 est = None  # not fully sampled near that pose: every readout (motion-blurred)
+        if est is None and keep is not None and not bool(keep.all()) and opt.coil_maps_method != "walsh" \
+                and opt.pose_windows:
+            # ESPIRiT from every readout, in the calibration windows whose samples share one pose
+            # (within a tenth of a voxel): the signal subspace is the scanner-fixed maps', the same
+            # in every pose; after sudden moves every window inside one hold qualifies
+            try:
+                feats = pose_features(cal.motion.to(torch.float64), opt.state_radius_mm)[cal.readout]
+                est = estimate_coil_maps(cal.y, cal.omega, im_size, method="espirit",
+                                         calibration_size=opt.calibration_size, lines=lines, backend=backend,
+                                         dtype=opt.dtype, max_chunk_voxels=chunk_vox, pose_features=feats,
+                                         pose_tolerance_mm=0.1 * float(dv.min()))
+                est.info["calibration_readouts"] = "all, in windows of one pose"
+            except ValueError:
+                est = None  # too few such windows (continuous motion): every readout (motion-blurred)
         if est is None:
             # Motion-blurred calibration data break ESPIRiT's k-space consistency; Walsh's local
             # covariance averages over the blur, so ``auto`` uses it there.

@@ -154,6 +154,75 @@ def test_espirit_recovers_smooth_maps(ndim: int) -> None:
         assert (res.eigenvalue.numpy()[far] < 0.8).mean() > 0.9
 
 
+def test_espirit_in_windows_of_one_pose_after_a_sudden_move() -> None:
+    """Calibration data acquired across a sudden move (10 deg / 6 mm at the middle partition;
+    closed-form k-space of the simulator's phantom and scanner-fixed coils): ESPIRiT in the
+    windows whose samples share one pose recovers the maps, and far better than Walsh on the
+    motion-blurred data (the recon's choice before)."""
+    from scipy.spatial.transform import Rotation
+
+    from mocorecon.coils import estimate_coil_maps
+    from mocorecon.coils.espirit import consistent_windows
+    from mocorecon.motion.states import pose_features
+
+    N, fov = (24, 24, 24), (220.0,) * 3
+    dv = np.array(fov) / np.array(N)
+    objs = ph.shepp_logan_3d(fov)
+    coils = ph.CoilBasis.birdcage_like(6, fov, 3, seed=1, order=1)
+    grids = np.meshgrid(*[np.arange(n) - n // 2 for n in N], indexing="ij")
+    m = np.stack([g.reshape(-1) for g in grids], 1)  # (K, 3) k indices; readout = (e1, e2) line
+    k = 2 * np.pi * m / np.array(fov)  # rad/mm
+    B = np.eye(4)
+    B[:3, :3] = Rotation.from_rotvec(np.radians(10.0) * np.array([0.6, 0.3, 0.74]) / np.linalg.norm([0.6, 0.3, 0.74])
+                                     ).as_matrix()
+    B[:3, 3] = [4.0, -3.0, 3.0]
+    moved = m[:, 2] >= 0  # the second half of the partitions after the move
+    motion = np.where(moved[:, None, None], B, np.eye(4))
+    y = ph.kspace_with_coils(torch.from_numpy(k), objs, coils, motion=torch.from_numpy(motion),
+                             coils_fixed_to="scanner").to(torch.complex64)
+    omega = torch.from_numpy((m * 2 * np.pi / np.array(N)).T.copy())  # rad/voxel
+    feats = pose_features(torch.from_numpy(motion), 60.0)
+    est = estimate_coil_maps(y, omega, N, method="espirit", calibration_size=24, pose_features=feats,
+                             pose_tolerance_mm=0.1 * float(dv.min()))
+    assert "calibration_windows" in est.info
+    blurred = estimate_coil_maps(y, omega, N, method="walsh", calibration_size=24)
+    img = ph.rasterize(objs, N, list(dv), supersample=1).numpy()
+    truth = coils.evaluate(N, list(dv)).numpy()
+    truth = truth / np.sqrt((np.abs(truth) ** 2).sum(0))
+    inside = img > 0.2
+    err = {}
+    for name, e in (("windows", est.maps.numpy()), ("walsh", blurred.maps.numpy())):
+        agree = np.abs((np.conj(e) * truth).sum(0)) / np.sqrt((np.abs(e) ** 2).sum(0)).clip(1e-12)
+        err[name] = float((1 - agree[inside] ** 2).mean())
+    assert err["windows"] < 1e-3, err  # measured: 1.6e-4, Walsh 1.7e-3
+    assert err["windows"] < 0.25 * err["walsh"], err
+    # the windows straddling the move (partitions 7 and 8 of this block) are the ones left out
+    f = feats.reshape(*N, -1)[4:20, 4:20, 4:20].float()
+    win = consistent_windows(f, 6, 0.1)
+    assert not win[:, :, 3:8].any() and win[:, :, :3].all() and win[:, :, 8:].all()
+
+
+def test_recon_after_sudden_moves_calibrates_in_windows_of_one_pose(tmp_path: Path) -> None:
+    """End to end (the simulator's file, three sudden moves, 32 partitions): the recon's maps
+    come from ESPIRiT in the windows of one pose, and the sidecar says so."""
+    import json
+
+    import yaml
+
+    from mocorecon.sim.simulate import simulate
+
+    sim = simulate(tmp_path / "d", matrix=(24, 24, 32), fov_mm=(220.0, 220.0, 220.0), n_coils=4,
+                   motion="sudden", max_rotation_deg=12.0, max_translation_mm=8.0)
+    cfg = yaml.safe_load(Path(sim.config).read_text())
+    for key in ("kspace", "tracking", "cross_calibration"):
+        cfg[key] = str(Path(sim.config).parent / cfg[key])
+    reconstruct({**cfg, "iterations": 3, "output": str(tmp_path / "r.nii.gz")}, write=True)
+    maps = json.loads((tmp_path / "r.json").read_text())["solver"][0]["coil_maps"]
+    assert maps["method"] == "espirit" and maps["calibration_readouts"] == "all, in windows of one pose", maps
+    n, total = (int(v) for v in maps["calibration_windows"].split()[:3:2])
+    assert 0 < n < total
+
+
 @pytest.fixture(scope="module")
 def generator_files(tmp_path_factory) -> dict[str, Path]:
     if GENERATOR is None:

@@ -31,12 +31,12 @@ from torch import Tensor
 
 from ..operators.nufft import NUFFT
 from ..options import COIL_MAP_METHODS
-from .espirit import espirit_maps
+from .espirit import consistent_windows, espirit_maps
 from .resample import box_average, dilate, normalize_maps, upsample_centered
 from .walsh import object_mask, walsh_maps
 
 __all__ = ["CoilMapEstimate", "COIL_MAP_METHODS", "estimate_coil_maps", "calibration_region",
-           "fully_sampled_box", "gridded_calibration", "lowres_coil_images", "pipe_menon_dcf"]
+           "fully_sampled_box", "gridded_calibration", "lowres_coil_images", "pipe_menon_dcf", "region_features"]
 
 
 
@@ -109,6 +109,47 @@ def calibration_region(y: Tensor, omega: Tensor, im_size: tuple[int, ...], size:
     acc.index_add_(1, lin, y[:, inside].to(torch.complex128))
     region = acc / counts.clamp_min(1)
     return region.reshape(y.shape[0], *size), counts.reshape(size)
+
+
+def region_features(features: Tensor, omega: Tensor, im_size: tuple[int, ...], size: tuple[int, ...],
+                    tolerance: float) -> Tensor:
+    """Pose features of the samples gathered by :func:`calibration_region`, per position.
+
+    Parameters
+    ----------
+    features : Tensor (K, F)
+        Pose features (mm) of every sample's readout.
+    omega, im_size, size
+        As for :func:`calibration_region`.
+    tolerance : float
+        Positions whose samples' features spread farther than this (mm) from their mean get NaN.
+
+    Returns
+    -------
+    Tensor (*size, F), float64
+        Mean features per position (NaN where none was sampled, or too spread).
+    """
+    nd = len(im_size)
+    n = torch.tensor(im_size, dtype=omega.dtype, device=omega.device)[:, None]
+    m = omega * n / (2 * math.pi)
+    mr = torch.round(m)
+    half = torch.tensor([s // 2 for s in size], device=omega.device)[:, None]
+    idx = mr.long() + half
+    sz = torch.tensor(size, device=omega.device)[:, None]
+    inside = ((m - mr).abs() < 1e-3).all(0) & ((idx >= 0) & (idx < sz)).all(0)
+    lin = torch.zeros(int(inside.sum()), dtype=torch.long, device=omega.device)
+    for d in range(nd):
+        lin = lin * size[d] + idx[d, inside]
+    total = math.prod(size)
+    f = features[inside].to(torch.float64)
+    F = f.shape[1]
+    counts = torch.zeros(total, dtype=torch.float64, device=f.device).index_add_(0, lin, torch.ones_like(f[:, 0]))
+    mean = torch.zeros(total, F, dtype=torch.float64, device=f.device).index_add_(0, lin, f)
+    mean = mean / counts.clamp_min(1)[:, None]
+    dev = torch.linalg.vector_norm(f - mean[lin], dim=1)
+    spread = torch.zeros(total, dtype=torch.float64, device=f.device).scatter_reduce_(0, lin, dev, "amax")
+    mean[(counts == 0) | (spread > tolerance)] = math.nan
+    return mean.reshape(*size, F)
 
 
 def fully_sampled_box(counts: Tensor, minimum: int = 1) -> tuple[int, ...] | None:
@@ -285,7 +326,8 @@ def estimate_coil_maps(y: Tensor, omega: Tensor, im_size: tuple[int, ...], *, me
                        calibration_size: int = 24, lines: tuple[int, ...] | None = None, backend: str = "auto",
                        dtype: torch.dtype = torch.complex64, kernel: int = 6, threshold: float = 1e-3,
                        crop: float = 0.8, fallback: tuple[Tensor, Tensor] | None = None,
-                       max_chunk_voxels: int = 1 << 17) -> CoilMapEstimate:
+                       max_chunk_voxels: int = 1 << 17, pose_features: Tensor | None = None,
+                       pose_tolerance_mm: float = 0.5) -> CoilMapEstimate:
     """Coil maps from samples, in the frame of their nominal positions.
 
     Parameters
@@ -309,6 +351,13 @@ def estimate_coil_maps(y: Tensor, omega: Tensor, im_size: tuple[int, ...], *, me
         for ESPIRiT only when they enlarge the fully sampled box.
     max_chunk_voxels : int
         Voxels whose ESPIRiT matrices are held at once (bounds memory).
+    pose_features : Tensor (K, F), optional
+        Pose features (mm, :func:`mocorecon.motion.states.pose_features`) of the readout of
+        every sample of ``y``: ESPIRiT then uses only the calibration windows whose samples lie
+        within ``pose_tolerance_mm`` of one pose (:func:`~mocorecon.coils.espirit.consistent_windows`):
+        calibration data acquired across sudden moves, every window inside one hold. Needs
+        windows enough for the calibration matrix (at least its columns), else ValueError
+        (``espirit``) or Walsh (``auto``).
 
     Returns
     -------
@@ -365,12 +414,18 @@ def estimate_coil_maps(y: Tensor, omega: Tensor, im_size: tuple[int, ...], *, me
         return est
     region, box, source = best
     lo = [s // 2 - b // 2 for s, b in zip(region.shape[1:], box)]
-    calib = region[(slice(None), *[slice(a, a + b) for a, b in zip(lo, box)])]
+    crop_box = tuple(slice(a, a + b) for a, b in zip(lo, box))
+    calib = region[(slice(None), *crop_box)]
     # A small region gets a smaller kernel (at least 3): ESPIRiT needs more windows than
     # kernel entries for a well-determined signal subspace.
     k_eff = max(3, min(kernel, min(box) - 2))
     n_windows = math.prod(b - k_eff + 1 for b in box)
     n_coils = y.shape[0]
+    windows = None
+    if pose_features is not None and source == "data":
+        feats = region_features(pose_features, omega, im_size, size, pose_tolerance_mm)[crop_box]
+        windows = consistent_windows(feats.to(torch.float32), k_eff, pose_tolerance_mm)
+        n_windows = int(windows.sum())
     if n_windows < n_coils * k_eff ** len(box):
         if method == "espirit":
             raise ValueError(f"coil_maps_method espirit: calibration region {list(box)} too small for "
@@ -379,7 +434,7 @@ def estimate_coil_maps(y: Tensor, omega: Tensor, im_size: tuple[int, ...], *, me
         est.info["note"] = f"calibration region {list(box)} too small for ESPIRiT: Walsh maps"
         return est
     res = espirit_maps(calib, im_size, kernel=k_eff, threshold=threshold, crop=crop, dtype=dtype,
-                       max_chunk_voxels=max_chunk_voxels)
+                       max_chunk_voxels=max_chunk_voxels, windows=windows)
     mask = res.eigenvalue > crop
     missed = _energy_outside(calib, im_size, mask)
     if missed > 0.05:  # the crop cuts into the object: inconsistent calibration data
@@ -389,9 +444,11 @@ def estimate_coil_maps(y: Tensor, omega: Tensor, im_size: tuple[int, ...], *, me
         est = _walsh(y, omega, im_size, lines, calibration_size, backend, dtype)
         est.info["note"] = f"ESPIRiT's crop left {100 * missed:.0f}% of the signal outside its maps: Walsh maps"
         return est
-    return CoilMapEstimate(normalize_maps(res.uncropped, mask), mask, "espirit",
-                           {"calibration_region": list(box), "kernels": res.n_kernels, "kernel": k_eff,
-                            "threshold": threshold, "crop": crop, "calibration_source": source})
+    info = {"calibration_region": list(box), "kernels": res.n_kernels, "kernel": k_eff,
+            "threshold": threshold, "crop": crop, "calibration_source": source}
+    if windows is not None:
+        info["calibration_windows"] = f"{n_windows} of {windows.numel()} (each within one pose)"
+    return CoilMapEstimate(normalize_maps(res.uncropped, mask), mask, "espirit", info)
 
 
 def calibration_pose(omega: Tensor, readout: Tensor, motion: Tensor, im_size: tuple[int, ...], *,

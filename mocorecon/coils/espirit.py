@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["EspiritResult", "espirit_maps", "calibration_matrix", "signal_subspace"]
+__all__ = ["EspiritResult", "espirit_maps", "calibration_matrix", "consistent_windows", "signal_subspace"]
 
 
 @dataclass
@@ -88,8 +88,13 @@ def calibration_matrix(calib: Tensor, kernel: int) -> Tensor:
     return v.reshape(math.prod(windows), C * math.prod(ks))
 
 
-def signal_subspace(calib: Tensor, kernel: int, threshold: float) -> tuple[Tensor, list[int]]:
+def signal_subspace(calib: Tensor, kernel: int, threshold: float,
+                    windows: Tensor | None = None) -> tuple[Tensor, list[int]]:
     """Signal-subspace kernels of a calibration region.
+
+    ``windows`` (bool, one per window position: ``cal - ks + 1`` per axis), if given, keeps
+    only those rows of the calibration matrix (for example the windows whose samples share
+    one pose, :func:`consistent_windows`).
 
     Returns
     -------
@@ -112,6 +117,8 @@ def signal_subspace(calib: Tensor, kernel: int, threshold: float) -> tuple[Tenso
     for w0 in range(0, n_win0, step):
         w1 = min(n_win0, w0 + step)
         A = calibration_matrix(y[:, w0 : w1 + ks[0] - 1], kernel)
+        if windows is not None:
+            A = A[windows[w0:w1].reshape(-1)]
         gram += A.conj().T @ A  # (C k^d, C k^d) = V S^2 V^H
     evals, evecs = torch.linalg.eigh(gram)
     evals, evecs = evals.to(torch.float64), evecs.to(torch.complex128)
@@ -123,6 +130,40 @@ def signal_subspace(calib: Tensor, kernel: int, threshold: float) -> tuple[Tenso
     keep = int((evals / top > threshold).sum())
     VH = evecs[:, :keep].conj().T  # rows of VH
     return VH.reshape(keep, C, *ks), ks
+
+
+def consistent_windows(features: Tensor, kernel: int, tolerance: float) -> Tensor:
+    """The calibration windows whose samples share one pose.
+
+    ESPIRiT's signal subspace is the object's: every window of ``FT(C m)`` lies in it for any
+    object ``m`` while the (scanner-fixed) maps ``C`` stay the same, so windows of different
+    motion states agree; a window whose samples come from different poses mixes two objects
+    and agrees with none.
+
+    Parameters
+    ----------
+    features : Tensor (*cal, F)
+        Pose features (:func:`mocorecon.motion.states.pose_features`, mm) of the readout of each
+        calibration position (NaN where the position holds samples of poses farther apart than
+        ``tolerance``).
+    kernel : int
+        Window width per axis (clipped to the region).
+    tolerance : float
+        Largest feature distance (mm) of a window's samples from its first one.
+
+    Returns
+    -------
+    Tensor of bool (*windows)
+    """
+    cal = features.shape[:-1]
+    ks = [min(kernel, n) for n in cal]
+    v = features
+    for ax, k in enumerate(ks):
+        v = v.unfold(ax, k, 1)  # (*windows, F, *ks)
+    nd = len(cal)
+    v = v.reshape(*v.shape[: nd + 1], -1)  # (*windows, F, prod ks)
+    d = torch.linalg.vector_norm(v - v[..., :1], dim=nd)  # (*windows, prod ks)
+    return (d <= tolerance).all(-1)  # NaN compares False
 
 
 def _axis_phasors(n: int, L: int, offset: int, dtype: torch.dtype, device: torch.device) -> Tensor:
@@ -178,7 +219,7 @@ def _top_eigenpairs(H: Tensor, iterations: int, floor: float = 0.0) -> tuple[Ten
 
 def espirit_maps(calib: Tensor, im_size: Sequence[int], *, kernel: int = 6, threshold: float = 1e-3,
                  crop: float = 0.8, iterations: int = 30, dtype: torch.dtype = torch.complex64,
-                 max_chunk_voxels: int = 1 << 17) -> EspiritResult:
+                 max_chunk_voxels: int = 1 << 17, windows: Tensor | None = None) -> EspiritResult:
     """ESPIRiT maps on an image grid.
 
     Parameters
@@ -196,6 +237,8 @@ def espirit_maps(calib: Tensor, im_size: Sequence[int], *, kernel: int = 6, thre
         Complex dtype of the returned maps.
     max_chunk_voxels : int
         Voxels processed together (bounds memory to about ``C^2 * chunk * 16`` bytes).
+    windows : Tensor of bool (*windows), optional
+        The calibration windows to use (see :func:`signal_subspace`).
 
     Returns
     -------
@@ -211,7 +254,7 @@ def espirit_maps(calib: Tensor, im_size: Sequence[int], *, kernel: int = 6, thre
     if not torch.isfinite(peak) or peak == 0:
         raise ValueError("ESPIRiT: the calibration region is empty or not finite")
     y = (calib.to(torch.complex128) / peak.to(torch.float64))
-    kernels, ks = signal_subspace(y, kernel, threshold)
+    kernels, ks = signal_subspace(y, kernel, threshold, windows)
     n_k = kernels.shape[0]
 
     # H's coefficients, exactly, from its values on an L^d grid (L = 2k - 1 avoids aliasing).

@@ -452,10 +452,15 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
     # from 0.089 to 0.055 against the motion-free one; refining the clock alone of a continuous
     # nod, the per-state maps bias the clock by 40 ms where one set (the dominant pose) does not.
     mode = "states" if "cross_calibration" in cfg.refine else "dominant"
+    # The maps of the refinement's model: Walsh's from the motion-blurred calibration data, not
+    # ESPIRiT's from the windows of one pose that the recons use (ReconOptions.pose_windows).
+    # Measured on the validation case (README, "The maps of the refinement's model"): with
+    # those, X ended 1.70 / 1.43 deg off at 32^3 / 48^3 instead of 0.36 / 0.34, and the 48^3
+    # image missed its target (1.03).
     first = reconstruct_samples(torch.from_numpy(np.ascontiguousarray(kspace[rows])), k_all[rows], matrix=grid,
                                 voxel_size_mm=dv, motion=B, sample_mask=acquired[rows], calibration=cal,
                                 calibration_fallback=fallback, whitening=whiten, recon_matrix=matrix,
-                                options=dataclasses.replace(opt, coil_mode=mode, max_iterations=1))
+                                options=dataclasses.replace(opt, coil_mode=mode, max_iterations=1, pose_windows=False))
     poses = first.state_motion.cpu().numpy() if first.coil_maps.shape[0] > 1 else None
     res = refine_calibration(kspace[rows], k_all[rows], raw.time_s[rows], log_data.times_s, log_data.poses, X,
                              cfg.clock_offset, motion.t_ref_s, S0.numpy(), first.coil_maps if poses is not None
@@ -734,7 +739,11 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
                     "residual_history": r["residuals"], "lambda": r["lambda"],
                     "density_compensation": r["coil_maps"].get("density_compensation", "none"),
                     # the support's bounding box CG solved on (null: the whole solve grid)
-                    "solve_box": r["coil_maps"].get("solve_box")}
+                    "solve_box": r["coil_maps"].get("solve_box"),
+                    # how the maps were estimated (or "user"), and from which calibration data
+                    "coil_maps": {k: r["coil_maps"][k] for k in ("method", "calibration_readouts",
+                                                                 "calibration_windows", "calibration_region")
+                                  if k in r["coil_maps"]}}
                    for r in per_recon],
         "backend": per_recon[0]["backend"], "coil_mode": per_recon[0]["coil_mode"],
         "motion_states": max(r["motion_states"] for r in per_recon),
