@@ -273,6 +273,9 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     side = json.loads((tmp_path / "o.json").read_text())
     ref = side["refinement"]
     assert {"accepted", "initial", "refined", "delta", "identifiable", "residual", "timings_s"} <= set(ref)
+    # the model's maps: estimated (never the windows of one pose; README, "The maps of the refinement's model")
+    assert ref["model_maps"]["method"] in ("walsh", "espirit")
+    assert ref["model_maps"].get("calibration_readouts") != "all, in windows of one pose"
     assert ref["initial"]["clock_offset_s"] == pytest.approx(12.44)
     assert {"held_out_before", "held_out_after", "held_out_z", "reason"} <= set(ref["residual"])
     res = ref["residual"]

@@ -471,7 +471,10 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
     new = readout_motion(raw.time_s, log_data.times_s, log_data.poses, res.cross_calibration,
                          clock_offset_s=res.clock_offset_s, reference_time_s=motion.t_ref_s,
                          out_of_range=cfg.out_of_range, source=str(cfg.tracking))
-    return res.cross_calibration, res.clock_offset_s, new, res.to_dict()
+    # how the maps of the refinement's model were estimated (the final recon's are in "solver")
+    model_maps = {**{k: first.stats["coil_maps"][k] for k in ("method", "calibration_readouts")
+                     if k in first.stats["coil_maps"]}, "coil_mode": first.stats["coil_mode"]}
+    return res.cross_calibration, res.clock_offset_s, new, {**res.to_dict(), "model_maps": model_maps}
 
 
 def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *, write: bool = False,
