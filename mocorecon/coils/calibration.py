@@ -70,6 +70,23 @@ def _region_sizes(im_size: tuple[int, ...], lines: tuple[int, ...], calibration_
     return tuple(max(1, min(n, calibration_size)) for n in im_size)
 
 
+def _region_positions(omega: Tensor, im_size: tuple[int, ...], size: tuple[int, ...]) -> tuple[Tensor, Tensor]:
+    """The samples (nd, K; rad/voxel of ``im_size``) on the Cartesian grid and inside the central
+    region ``size``: a mask (K,) and, for those, the region's linear index (C order, DC at
+    ``size // 2``)."""
+    n = torch.tensor(im_size, dtype=omega.dtype, device=omega.device)[:, None]
+    m = omega * n / (2 * math.pi)
+    mr = torch.round(m)
+    half = torch.tensor([s // 2 for s in size], device=omega.device)[:, None]
+    idx = mr.long() + half
+    sz = torch.tensor(size, device=omega.device)[:, None]
+    inside = ((m - mr).abs() < 1e-3).all(0) & ((idx >= 0) & (idx < sz)).all(0)
+    lin = torch.zeros(int(inside.sum()), dtype=torch.long, device=omega.device)
+    for d in range(len(im_size)):
+        lin = lin * size[d] + idx[d, inside]
+    return inside, lin
+
+
 def calibration_region(y: Tensor, omega: Tensor, im_size: tuple[int, ...], size: tuple[int, ...]
                        ) -> tuple[Tensor, Tensor] | None:
     """Gather on-grid samples into the central Cartesian region.
@@ -88,20 +105,9 @@ def calibration_region(y: Tensor, omega: Tensor, im_size: tuple[int, ...], size:
     counts : Tensor (*size)
         Samples per position; None is returned when no sample is on the grid.
     """
-    nd = len(im_size)
-    n = torch.tensor(im_size, dtype=omega.dtype, device=omega.device)[:, None]
-    m = omega * n / (2 * math.pi)
-    mr = torch.round(m)
-    on_grid = ((m - mr).abs() < 1e-3).all(0)
-    half = torch.tensor([s // 2 for s in size], device=omega.device)[:, None]
-    idx = mr.long() + half
-    sz = torch.tensor(size, device=omega.device)[:, None]
-    inside = on_grid & ((idx >= 0) & (idx < sz)).all(0)
+    inside, lin = _region_positions(omega, im_size, size)
     if not bool(inside.any()):
         return None
-    lin = torch.zeros(int(inside.sum()), dtype=torch.long, device=omega.device)
-    for d in range(nd):
-        lin = lin * size[d] + idx[d, inside]
     total = math.prod(size)
     counts = torch.zeros(total, dtype=torch.float64, device=y.device).index_add_(
         0, lin, torch.ones(lin.numel(), dtype=torch.float64, device=y.device))
@@ -129,17 +135,7 @@ def region_features(features: Tensor, omega: Tensor, im_size: tuple[int, ...], s
     Tensor (*size, F), float64
         Mean features per position (NaN where none was sampled, or too spread).
     """
-    nd = len(im_size)
-    n = torch.tensor(im_size, dtype=omega.dtype, device=omega.device)[:, None]
-    m = omega * n / (2 * math.pi)
-    mr = torch.round(m)
-    half = torch.tensor([s // 2 for s in size], device=omega.device)[:, None]
-    idx = mr.long() + half
-    sz = torch.tensor(size, device=omega.device)[:, None]
-    inside = ((m - mr).abs() < 1e-3).all(0) & ((idx >= 0) & (idx < sz)).all(0)
-    lin = torch.zeros(int(inside.sum()), dtype=torch.long, device=omega.device)
-    for d in range(nd):
-        lin = lin * size[d] + idx[d, inside]
+    inside, lin = _region_positions(omega, im_size, size)
     total = math.prod(size)
     f = features[inside].to(torch.float64)
     F = f.shape[1]

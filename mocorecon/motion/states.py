@@ -74,11 +74,11 @@ def _farthest_point_centres(f: Tensor, k: int, min_neighbours: int, radius: floa
     for _ in range(1, k):
         d = torch.cdist(f, centres).min(dim=1).values
         pick = int(d.argmax())
-        if min_neighbours > 1:
-            for i in torch.argsort(d, descending=True)[:candidates].tolist():
-                if int((torch.linalg.vector_norm(f - f[i], dim=1) <= radius).sum()) >= min_neighbours:
-                    pick = i
-                    break
+        if min_neighbours > 1:  # the farthest of the candidates with enough neighbours, if any
+            cand = torch.argsort(d, descending=True)[:candidates]
+            dense = (torch.cdist(f[cand], f) <= radius).sum(1) >= min_neighbours
+            if bool(dense.any()):
+                pick = int(cand[int(dense.to(torch.int8).argmax())])
         centres = torch.cat([centres, f[pick][None]], dim=0)
     return centres
 
