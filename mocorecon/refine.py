@@ -286,6 +286,9 @@ class _Problem:
 
     def positions(self, theta: Tensor, rows: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """Rotated positions (3, K) rad/voxel and phases (K,) of the samples ``mask`` of ``rows``."""
+        active = mask.any(1)  # only the readouts with samples (the coarse grid keeps about a quarter)
+        if not bool(active.all()):
+            rows, mask = rows[active], mask[active]
         aug = self.augmented(theta, rows)
         om = (aug.k_rotated * self.dv)[mask].T.clamp(-math.pi, math.pi)
         phi = aug.phi[mask] if self.box is None else aug.phi[mask] + self.box.phase(om)

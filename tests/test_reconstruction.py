@@ -102,6 +102,24 @@ def test_2d_exact_model_converges_to_motion_free(case_2d: dict) -> None:
     assert nrmse(corr.image, ref.image) < 2e-3
 
 
+def test_maps_only_stops_after_the_coil_model(case_2d: dict) -> None:
+    """``maps_only`` returns the coil model the full recon solves with (the maps of every motion
+    state and their poses), without an image: what the calibration refinement's model takes."""
+    c = case_2d
+    kw = dict(matrix=(c["N"], c["N"]), voxel_size_mm=(c["dv"],) * 2, motion=c["B"],
+              options=ReconOptions(max_iterations=2, lam=1e-3, coil_mode="states", max_states=4))
+    full = reconstruct_samples(c["moving"], c["k"], **kw)
+    model = reconstruct_samples(c["moving"], c["k"], maps_only=True, **kw)
+    assert model.image is None and full.image is not None
+    assert model.coil_maps.shape[0] == full.coil_maps.shape[0] > 1
+    assert torch.equal(model.coil_maps, full.coil_maps)
+    assert model.state_motion is not None and full.state_motion is not None
+    assert torch.equal(model.state_motion, full.state_motion)
+    for key in ("coil_mode", "coil_maps", "motion_states", "data_scale"):
+        assert model.stats[key] == full.stats[key]
+    assert "iterations" not in model.stats
+
+
 def test_backends_agree_on_recon(case_2d: dict) -> None:
     c = case_2d
     out = {}

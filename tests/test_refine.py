@@ -474,6 +474,37 @@ def test_fit_residual_and_the_cached_motion_agree_with_the_direct_ones() -> None
     assert prob.motion(g).requires_grad
 
 
+def test_positions_skip_the_readouts_without_samples() -> None:
+    """:meth:`_Problem.positions` augments only the readouts with samples in the mask (the
+    coarse grid keeps about a quarter of them): the positions and phases, and the residual and
+    its gradient, are those of the whole set of readouts masked afterwards."""
+    from mocorecon.kspace.augmented import augment_kspace
+
+    gen = torch.Generator().manual_seed(12)
+    prob = _two_state_problem(gen, 0.5, 0.6, data=True)
+    R, S = _SMALL_R, _SMALL_N[0]
+    rows = torch.arange(R)
+    mask = torch.rand(R, S, generator=gen) > 0.3
+    mask[::3] = False  # every third readout without samples
+    theta = torch.tensor([0.2, 0.4, -0.3, 0.1, 0.5, -0.2, 0.3], dtype=torch.float64)
+    om, phi = prob.positions(theta, rows, mask)
+    aug = augment_kspace(prob.k_nom[rows], prob.motion(theta)[rows])
+    om_ref = (aug.k_rotated * prob.dv)[mask].T.clamp(-math.pi, math.pi)
+    phi_ref = aug.phi[mask] if prob.box is None else aug.phi[mask] + prob.box.phase(om_ref)
+    np.testing.assert_array_equal(om.numpy(), om_ref.numpy())
+    np.testing.assert_array_equal(phi.numpy(), phi_ref.numpy())
+    x = torch.randn(*prob.im_size, dtype=torch.complex128, generator=gen)
+    th = theta.clone().requires_grad_(True)
+    loss = prob.residual(th, x, rows, mask)
+    g, = torch.autograd.grad(loss, th)
+    keep = mask.any(1)
+    th2 = theta.clone().requires_grad_(True)
+    loss2 = prob.residual(th2, x, rows[keep], mask[keep])
+    g2, = torch.autograd.grad(loss2, th2)
+    assert float(loss.detach()) == pytest.approx(float(loss2.detach()), rel=1e-12)
+    np.testing.assert_allclose(g.numpy(), g2.numpy(), rtol=1e-9, atol=1e-15)
+
+
 def test_scan_vertex_is_the_parabolas_minimum_between_the_neighbours() -> None:
     from mocorecon.refine import scan_vertex
 

@@ -460,7 +460,7 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
     first = reconstruct_samples(torch.from_numpy(np.ascontiguousarray(kspace[rows])), k_all[rows], matrix=grid,
                                 voxel_size_mm=dv, motion=B, sample_mask=acquired[rows], calibration=cal,
                                 calibration_fallback=fallback, whitening=whiten, recon_matrix=matrix,
-                                options=dataclasses.replace(opt, coil_mode=mode, max_iterations=1, pose_windows=False))
+                                options=dataclasses.replace(opt, coil_mode=mode, pose_windows=False), maps_only=True)
     poses = first.state_motion.cpu().numpy() if first.coil_maps.shape[0] > 1 else None
     res = refine_calibration(kspace[rows], k_all[rows], raw.time_s[rows], log_data.times_s, log_data.poses, X,
                              cfg.clock_offset, motion.t_ref_s, S0.numpy(), first.coil_maps if poses is not None
