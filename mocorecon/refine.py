@@ -75,6 +75,15 @@ phase; the NUFFT's derivative in its sample positions is
   on the clock.
 - **Stop**: when theta changes by less than 0.01 deg / 0.01 mm / 0.1 ms, or after
   ``outer_iterations``.
+- **Maps estimated jointly** (opt-in, ``coil_maps`` in ``refine``; slow): after the steps
+  above, the model's maps become scanner-fixed polynomials (:class:`_PolynomialMaps`, order 4,
+  35 terms a coil) fitted by least squares jointly with ``x`` and posed at each motion state's
+  pose at theta (the states follow theta), alternated with exact variable-projection
+  Gauss-Newton steps (:func:`_joint_steps`) on the samples inside 90% of the grid's box. Its
+  result replaces the steps' only if it predicts the held-out readouts significantly better,
+  each with the maps fitted at it (:func:`_paired_z`); the held-out check against the start
+  follows as above. Measured (README, "Maps estimated jointly"): X nearer the truth at 32^3 and
+  64^3, at 15-30x the time of a plain recon.
 """
 
 from __future__ import annotations
@@ -104,7 +113,7 @@ from .solvers.cg import cg
 __all__ = ["RefinementResult", "clock_candidates", "refine_calibration", "REFINABLE"]
 
 #: What can be refined.
-REFINABLE = ("clock_offset", "cross_calibration")
+REFINABLE = ("clock_offset", "cross_calibration", "coil_maps")
 #: theta's scaling: one unit is 10 ms, 1 deg or 1 mm.
 _SCALE = np.array([0.01] + [math.radians(1.0)] * 3 + [1.0] * 3)
 #: The held-out test is over the readouts whose motion the refinement moves by at least this
@@ -157,6 +166,9 @@ class RefinementResult:
         Each refined direction (a unit vector over the 7 parameters, in units of 10 ms, deg,
         mm), its curvature and its standard deviation in those units: ``std_units`` at fixed
         ``x``, ``std_projected_units`` with ``x`` free (the larger, honest one).
+    joint_maps : dict
+        With ``coil_maps`` in ``refine``: the jointly estimated maps' model, their states,
+        the alternations and the relative residual after each fit (empty otherwise).
     clock_search : dict
         The clock scan (empty when the clock is not refined): ``best_correction_s`` (where
         the local steps start), ``candidates_s`` (judged on the full grid), ``step_s``, and
@@ -175,13 +187,15 @@ class RefinementResult:
     delta: dict[str, Any]
     identifiable: list[dict[str, Any]] = field(default_factory=list)
     clock_search: dict[str, Any] = field(default_factory=dict)
+    joint_maps: dict[str, Any] = field(default_factory=dict)
     residual: dict[str, Any] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (for the sidecar)."""
         return {"accepted": self.accepted, "initial": self.initial, "refined": self.refined, "delta": self.delta,
-                "identifiable": self.identifiable, "clock_search": self.clock_search, "residual": self.residual,
+                "identifiable": self.identifiable, "clock_search": self.clock_search,
+                **({"joint_maps": self.joint_maps} if self.joint_maps else {}), "residual": self.residual,
                 "timings_s": self.timings_s,
                 "cross_calibration_used": self.cross_calibration.tolist(),
                 "clock_offset_used_s": self.clock_offset_s}
@@ -508,10 +522,181 @@ def _clock_on_full_grid(prob: _Problem, theta: Tensor, x: Tensor, rows: Tensor, 
             "std_projected_units": math.sqrt(2 * sigma2 / max(Hp, 1e-300)), "grid": "full"}
 
 
+#: The jointly estimated maps (``refine`` with ``coil_maps``): monomials of the logical
+#: coordinates (scaled by :data:`_MAP_SCALE_MM`) up to this order, 35 a coil at order 4.
+_MAP_ORDER = 4
+_MAP_SCALE_MM = 110.0
+#: The joint stage's settings: alternations of (maps fitted with x, exact steps), the rounds of
+#: each fit, CG iterations of x per round and per trial, steps per alternation.
+_MAP_ALTERNATIONS = 2
+_MAP_FIT_ROUNDS = 2
+_MAP_X_ITERATIONS = 20
+_MAP_STEPS = 3
+#: The 90% box: the joint stage's samples lie within this fraction of the grid's k-space box on
+#: every axis (measured: the grid models a rotated sample near its edge poorly; README,
+#: "The grid's edge, the flat valley, and where the path stops").
+_MAP_BOX = 0.9
+
+
+class _PolynomialMaps:
+    """Scanner-fixed coil maps estimated jointly with the image: ``C_c(u) = sum_p a_cp
+    b_p(u / L)``, ``b_p`` the monomials of the logical coordinates ``u`` (mm, ``L`` =
+    :data:`_MAP_SCALE_MM`) up to :data:`_MAP_ORDER`. Each motion state sees them at its pose,
+    ``C_c(B_s r)`` (``r`` the solve box's voxel centres, reference frame), and the poses follow
+    theta: ``B_s`` is the motion at theta of a representative readout of the state (the one
+    nearest the mean of its pose features when the stage starts), and every readout takes the
+    state whose pose at theta is nearest to its own. So the maps are re-posed, not held, as theta
+    moves (measured: the simulator's exact maps held at the poses of a calibration 3 deg off put
+    the residual's minimum 1.6 deg from the truth, posed at the truth 0.18 deg)."""
+
+    def __init__(self, prob: _Problem, theta: Tensor, rows: Tensor) -> None:
+        from .geometry.grid import voxel_coordinates
+
+        self.prob = prob
+        grid = prob.im_size if prob.box is None else prob.box.grid
+        u = voxel_coordinates(grid, prob.dv)
+        u = u if prob.box is None else u[prob.box.slices]
+        self.u = u.reshape(-1, 3)  # (V, 3) mm, the box's voxels
+        self.powers = [(i, j, k) for i in range(_MAP_ORDER + 1) for j in range(_MAP_ORDER + 1)
+                       for k in range(_MAP_ORDER + 1) if i + j + k <= _MAP_ORDER]
+        with torch.no_grad():
+            f = pose_features(prob.motion(theta)[rows], 60.0)
+            st = torch.cdist(f, prob.state_features).argmin(1) if prob.state_features is not None \
+                else torch.zeros(len(rows), dtype=torch.long)
+            reps = []
+            for s in torch.unique(st).tolist():
+                idx = torch.nonzero(st == s).flatten()
+                reps.append(int(rows[idx[torch.cdist(f[idx], f[idx].mean(0, keepdim=True)).argmin()]]))
+        self.reps = torch.as_tensor(reps)
+        self.coef: Tensor | None = None  # (C, P)
+
+    def basis(self, B: Tensor) -> Tensor:
+        """The monomials (P, *box), float32, at one state's pose ``B`` (4, 4)."""
+        r = ((self.u @ B[:3, :3].T + B[:3, 3]) / _MAP_SCALE_MM).to(torch.float32)
+        b = torch.stack([r[:, 0] ** i * r[:, 1] ** j * r[:, 2] ** k for i, j, k in self.powers])
+        return b.reshape(len(self.powers), *self.prob.im_size)
+
+    def problem(self, theta: Tensor) -> _Problem:
+        """The problem with the maps posed at theta's state poses (its states follow them)."""
+        assert self.coef is not None
+        out = copy.copy(self.prob)
+        poses = self.prob.motion(theta)[self.reps].detach()
+        re, im = self.coef.real.to(torch.float32), self.coef.imag.to(torch.float32)
+        maps = []
+        for B in poses:  # one state at a time: (P, *box) at most
+            b = self.basis(B).reshape(len(self.powers), -1)
+            maps.append(torch.complex(re @ b, im @ b).reshape(-1, *self.prob.im_size))
+        out.maps = torch.stack(maps).to(self.prob.maps.dtype)
+        out.state_features = pose_features(poses, 60.0)
+        return out
+
+    def fit(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor) -> None:
+        """The coefficients (C, P) by linear least squares at theta and x (*box): each state's
+        monomials times x through its NUFFT (one transform per monomial) give the design."""
+        with torch.no_grad():
+            f = pose_features(self.prob.motion(theta)[rows], 60.0)
+            st = torch.cdist(f, pose_features(self.prob.motion(theta)[self.reps], 60.0)).argmin(1)
+            states = st[:, None].expand(-1, mask.shape[1])[mask]  # as :meth:`problem`'s
+            om, phi = self.prob.positions(theta, rows, mask)
+            poses = self.prob.motion(theta)[self.reps]
+            A = torch.zeros(len(self.powers), om.shape[1], dtype=self.prob.y.dtype)
+            for s, B in enumerate(poses):
+                sel = torch.nonzero(states == s).flatten()
+                if len(sel):
+                    A[:, sel] = nufft_forward(self.basis(B) * x.to(A.dtype), om[:, sel].contiguous(),
+                                              backend=self.prob.backend, eps=_PREDICT_EPS) * \
+                        torch.polar(torch.ones_like(phi[sel]), -phi[sel]).to(A.dtype)
+            A = A.to(torch.complex128)
+            G = A.conj() @ A.T
+            rhs = A.conj() @ self.prob.y[:, rows][:, mask].to(torch.complex128).T  # (P, C)
+            ridge = 1e-9 * float(torch.diagonal(G).real.mean()) * torch.eye(len(self.powers), dtype=G.dtype)
+            self.coef = torch.linalg.solve(G + ridge, rhs).T.contiguous()
+
+
+def _joint_steps(poly: _PolynomialMaps, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, sub: np.ndarray,
+                 bounds: np.ndarray, lam: float, steps: int, history: list[float],
+                 progress: Any | None) -> tuple[Tensor, Tensor, float]:
+    """Exact variable-projection Gauss-Newton steps in the subspace ``sub`` (7, k) with the maps
+    re-posed at every theta: ``x`` re-fitted (:data:`_MAP_X_ITERATIONS` CG iterations, warm) at
+    every trial, the curvature the projected problem's (:meth:`_Problem.reduced_curvature`,
+    the Jacobian by central differences with the maps re-posed), the step doubled while the
+    residual falls (up to 4x) or halved until it does. Measured (README): the shipped steps'
+    4 warm CG iterations a trial stop them short; these reach the minimum."""
+    free = [i for i in range(7) if np.abs(sub[i]).max() > 0]
+    Bs = sub[free]
+    x, f = poly.problem(theta).fit(theta, rows, mask, x, lam, _MAP_X_ITERATIONS)
+    h = 0.05
+    for it in range(steps):
+        q = poly.problem(theta)
+        with torch.no_grad():
+            st = q.states(theta, rows, mask)
+            cols = []
+            for i in free:
+                e = torch.zeros_like(theta)
+                e[i] = h
+                pm = [poly.problem(t).predict(x, *q.positions(t, rows, mask), st) for t in (theta + e, theta - e)]
+                cols.append((pm[0] - pm[1]) / (2 * h))
+            J = torch.stack(cols)
+            if it == 0:  # the projected curvature once (7 more CG solves); the later steps reuse it
+                Hp = q.reduced_curvature(theta, x, rows, mask, free, lam, iterations=6, J=J)
+            r = q.predict(x, *q.positions(theta, rows, mask), st) - q.y[:, rows][:, mask]
+            g = 2 * (J.reshape(len(free), -1).conj().to(torch.complex128) @ r.reshape(-1).to(torch.complex128)).real
+            g = g.numpy() / q.data_energy(rows, mask)
+        Hz = Bs.T @ Hp @ Bs
+        Hz = 0.5 * (Hz + Hz.T) + 1e-9 * max(float(np.abs(np.diag(Hz)).max()), 1e-300) * np.eye(Bs.shape[1])
+        step = torch.as_tensor(sub @ -np.linalg.solve(Hz, Bs.T @ g))
+        lo, hi = -torch.as_tensor(bounds), torch.as_tensor(bounds)
+        best: tuple[Tensor, Tensor, float] | None = None
+        for t in (1.0, 2.0, 4.0):
+            cand = torch.clamp(theta + t * step, lo, hi)
+            x_c, fc = poly.problem(cand).fit(cand, rows, mask, x, lam, _MAP_X_ITERATIONS)
+            if fc >= (best[2] if best is not None else f):
+                break
+            best = (cand, x_c, fc)
+        if best is None:
+            for t in (0.5, 0.25, 0.125):
+                cand = torch.clamp(theta + t * step, lo, hi)
+                x_c, fc = poly.problem(cand).fit(cand, rows, mask, x, lam, _MAP_X_ITERATIONS)
+                if fc < f:
+                    best = (cand, x_c, fc)
+                    break
+        if best is None:
+            break
+        moved = (best[0] - theta).abs().numpy()
+        theta, x, f = best
+        history.append(f)
+        if progress is not None:
+            phys = (theta * torch.as_tensor(_SCALE)).numpy()
+            progress(f"refine: joint maps step {it + 1}/{steps} residual {f:.4g}, clock {phys[0] * 1e3:+.1f} ms, "
+                     f"rotation ({', '.join(f'{v:+.2f}' for v in np.degrees(phys[1:4]))}) deg")
+        if moved[0] * _SCALE[0] < 1e-4 and (moved[1:4] < 0.01).all() and (moved[4:] < 0.01).all():
+            break
+    return theta, x, f
+
+
+def _paired_z(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Tensor, train: Tensor, m_tr: Tensor,
+              hold: Tensor, m_ho: Tensor, lam: float) -> tuple[float, float, float, int]:
+    """The held-out test of theta_b against theta_a, each with its own problem (its own maps):
+    x fitted on the training samples ``m_tr`` of ``train`` from zero (:data:`_HELD_OUT_ITERATIONS`
+    CG iterations) for each, the residual of each held-out readout, and the paired statistic
+    over all of them (the maps differ, so every readout's prediction does): the mean of the log
+    of the residual ratios over its standard error. Returns (relative held-out residual at a,
+    at b, z, readouts tested)."""
+    with torch.no_grad():
+        xa = prob_a.solve_x(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
+        ra = prob_a.residual_per_readout(theta_a, xa, hold, m_ho)
+        xb = prob_b.solve_x(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
+        rb = prob_b.residual_per_readout(theta_b, xb, hold, m_ho)
+    norm = prob_a.data_energy(hold, m_ho)
+    d = (torch.log(ra.clamp_min(1e-300)) - torch.log(rb.clamp_min(1e-300))).numpy()[m_ho.any(1).numpy()]
+    z = float(d.mean() / max(d.std(ddof=1) / math.sqrt(len(d)), 1e-300)) if len(d) > 1 else 0.0
+    return float(ra.sum()) / norm, float(rb.sum()) / norm, z, int(len(d))
+
+
 def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_times_s: Any, log_poses: Any,
                        cross_calibration: Any, clock_offset_s: float, reference_time_s: float,
                        logical_from_patient: Any, coil_maps: Any, voxel_size_mm: Any, *,
-                       refine: tuple[str, ...] = REFINABLE, sample_mask: Any | None = None,
+                       refine: tuple[str, ...] = ("clock_offset", "cross_calibration"), sample_mask: Any | None = None,
                        coil_poses: Any | None = None,
                        rotation_bound_deg: float = 5.0, translation_bound_mm: float = 5.0,
                        clock_bound_s: float = 0.5, outer_iterations: int = 4, coarse: int = 2,
@@ -546,7 +731,10 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         of the state nearest to its motion at the current theta (needed with several sets).
     voxel_size_mm : (3,)
     refine : tuple of str
-        Any of :data:`REFINABLE`.
+        Any of :data:`REFINABLE`: ``clock_offset`` and ``cross_calibration`` are the
+        parameters; ``coil_maps`` (with either) also estimates the maps of the model jointly
+        with the image after the steps above and refines again with them (slow: see the
+        README, "Maps estimated jointly").
     coil_energy : float
         Fraction of the data's energy kept by the SVD coil compression of the refinement (1:
         none).
@@ -596,6 +784,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     identifiable: list[dict[str, Any]] = []
     clock_search: dict[str, Any] = {}
     basis = None
+    x_full: Tensor | None = None  # x of the full grid's steps
     times_t = torch.as_tensor(readout_times_s, dtype=f64)
     # the log prepared once: the clock's interpolation runs hundreds of times
     log = PoseLog(torch.as_tensor(log_times_s, dtype=f64), torch.as_tensor(np.asarray(log_poses), dtype=f64))
@@ -806,6 +995,53 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 break
 
         lap(f"stage{stage + 1}_steps_s")
+        if factor == 1:
+            x_full = x_tr
+    joint: dict[str, Any] = {}
+    if "coil_maps" in refine and x_full is not None and basis is not None and basis.shape[1] > 0:
+        # The maps estimated jointly with x and re-posed as theta moves, alternating with exact
+        # steps, on the samples inside 90% of the grid's box (README, "Maps estimated jointly").
+        inside_j = ((k_nom * dv_full).abs() <= math.pi * _MAP_BOX).all(-1) & valid
+        m_j = full.in_band([theta], train, inside_j[train])
+        poly = _PolynomialMaps(full, theta, train)
+        theta_s, x_j, fit_res = theta, x_full, []
+        shipped: _Problem | None = None
+        for a in range(_MAP_ALTERNATIONS + 1):
+            for _ in range(_MAP_FIT_ROUNDS):
+                poly.fit(theta, x_j, train, m_j)
+                x_j, r_fit = poly.problem(theta).fit(theta, train, m_j, x_j, lam, _MAP_X_ITERATIONS)
+                fit_res.append(r_fit)
+            if a == 0:
+                shipped = poly.problem(theta_s)  # the maps fitted at the steps' result
+            if a == _MAP_ALTERNATIONS:
+                break  # the last fit: the maps at the final theta, for the test below
+            theta, x_j, _ = _joint_steps(poly, theta, x_j, train, m_j, basis, bounds, lam, _MAP_STEPS, history,
+                                         progress)
+        # The joint result replaces the steps' result only if it predicts the held-out readouts
+        # significantly better, each with the maps fitted at it (a paired test over all of them).
+        # Measured at 16^3: the joint stage ran X's translation to its bounds (z = 2.0: kept out);
+        # at 32^3 z = 5.0 (used)
+        assert shipped is not None
+        m_tr_j = full.in_band([theta_s, theta], train, inside_f[train])
+        m_ho_j = full.in_band([theta_s, theta], hold, inside_f[hold])
+        hs, hj, zj, nj = _paired_z(shipped, theta_s, poly.problem(theta), theta, train, m_tr_j, hold, m_ho_j, lam)
+        use_joint = bool((theta != theta_s).any()) and hj < hs * (1 - 1e-3) and zj > held_out_z
+        th_s, th_j = (theta_s * torch.as_tensor(_SCALE)).numpy(), (theta * torch.as_tensor(_SCALE)).numpy()
+        joint = {"model": f"polynomial of order {_MAP_ORDER} in the logical coordinates ({len(poly.powers)} terms "
+                          "a coil), scanner-fixed, posed at each motion state's pose at theta",
+                 "states": int(len(poly.reps)), "alternations": _MAP_ALTERNATIONS, "fit_residuals": fit_res,
+                 "box_fraction": _MAP_BOX, "used": use_joint,
+                 "steps_result": {"clock_s": float(th_s[0]), "rotation_deg": np.degrees(th_s[1:4]).tolist(),
+                                  "translation_mm": th_s[4:].tolist()},
+                 "joint_result": {"clock_s": float(th_j[0]), "rotation_deg": np.degrees(th_j[1:4]).tolist(),
+                                  "translation_mm": th_j[4:].tolist()},
+                 "held_out_steps_result": hs, "held_out_joint_result": hj, "held_out_z": zj,
+                 "held_out_readouts_tested": nj}
+        if not use_joint:
+            theta = theta_s
+        if progress is not None:
+            progress(f"refine: joint maps {'used' if use_joint else 'not used'} (held-out z = {zj:.1f})")
+        lap("joint_maps_s")
     # held-out check on the full grid: x fitted on the training readouts for each theta
     prob_f = full
     # the samples inside the grid's box both before and after
@@ -848,6 +1084,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                "translation_mm": th[4:].tolist()},
         identifiable=identifiable,
         clock_search=clock_search,
+        joint_maps=joint,
         residual={"held_out_before": before, "held_out_after": after, "held_out_z": z,
                   "held_out_readouts": int(len(hold)), "held_out_readouts_tested": int(len(d)),
                   "training_history": history,

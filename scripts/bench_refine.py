@@ -19,7 +19,9 @@ Printed, for each size:
   refinement was accepted;
 - the refinement's own stages (the sidecar's ``refinement.timings_s``).
 
-    python scripts/bench_refine.py [--size 32 48 64] [--seed 0] [--workdir DIR] [--json out.json]
+    python scripts/bench_refine.py [--size 32 48 64] [--seed 0] [--workdir DIR] [--json out.json] [--joint-maps]
+
+``--joint-maps`` refines with ``coil_maps`` too (the maps estimated jointly: slow).
 """
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ from mocorecon.pipeline import validate as V
 from mocorecon.sim.simulate import simulate
 
 
-def run_case(size: int, seed: int | None, workdir: Path) -> dict[str, float | dict[str, float]]:
+def run_case(size: int, seed: int | None, workdir: Path,
+             joint_maps: bool = False) -> dict[str, float | dict[str, float]]:
     """The refinement scenario at ``size``^3 in ``workdir``: its metrics and stage timings."""
     spec = {"matrix": (size, size, size), **V._SUDDEN}
     if seed is not None:
@@ -47,7 +50,8 @@ def run_case(size: int, seed: int | None, workdir: Path) -> dict[str, float | di
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         sim = simulate(d / "data", **sc.simulate)
-        V._refine_scenario(sc, d, sim, metrics)
+        V._refine_scenario(sc, d, sim, metrics, ("clock_offset", "cross_calibration")
+                           + (("coil_maps",) if joint_maps else ()))
     stages = json.loads((d / "refined.json").read_text())["refinement"]["timings_s"]
     return {**metrics, "stages_s": stages}
 
@@ -58,13 +62,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=None, help="simulator seed (default: the suite's)")
     ap.add_argument("--workdir", type=Path, default=None, help="keep the data and images here")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--joint-maps", action="store_true", help="refine with coil_maps too (the maps jointly)")
     args = ap.parse_args(argv)
     results: dict[str, dict[str, float | dict[str, float]]] = {}
     with tempfile.TemporaryDirectory(prefix="mocorecon-bench-refine-") as tmp:
         root = args.workdir if args.workdir is not None else Path(tmp)
         for n in args.size:
             print(f"{n}^3 ...", file=sys.stderr, flush=True)
-            results[f"{n}^3"] = run_case(n, args.seed, root)
+            results[f"{n}^3"] = run_case(n, args.seed, root, args.joint_maps)
     head = (f"{'size':>6} {'plain_s':>8} {'(before':>7} {'after)':>7} {'refined_s':>9} {'ratio':>6} "
             f"{'image/target':>12} {'clock_ms':>8} {'X_deg':>6} {'accepted':>8}")
     print(head)

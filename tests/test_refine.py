@@ -321,6 +321,42 @@ def test_refinement_finds_a_clock_the_coarse_grid_cannot_see(tmp_path: Path,
     assert ref["accepted"] and ref["refined"]["clock_offset_s"] == pytest.approx(12.5, abs=0.01)
 
 
+def test_refinement_with_joint_maps_records_them_and_guards_the_result(tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """``--refine clock_offset,cross_calibration,coil_maps`` on the validation case's scan at
+    16^3 (three sudden moves; X 3 deg / 3 mm and the clock 100 ms off): the maps are estimated
+    jointly (their fit residual falls from round to round) and the sidecar says how. The joint
+    result replaces the steps' only if it predicts the held-out readouts significantly better,
+    each with the maps fitted at it. Measured here: the joint stage runs X's translation to its
+    bounds on this coarse grid, and the test keeps the steps' result."""
+    from mocorecon.io.tracking import write_cross_calibration
+    from mocorecon.pipeline import validate as V
+    from mocorecon.sim import numerics as nm
+
+    sim = simulate(tmp_path / "d", matrix=(16, 16, 16), **V._SUDDEN)
+    e = V.REFINE_ERROR
+    err = nm.about(nm.rotation_about(nm.unit(e["axis"]), math.radians(e["rotation_deg"])), np.zeros(3),
+                   e["translation_mm"] * nm.unit(e["direction"]))
+    write_cross_calibration(tmp_path / "xw.txt", err @ sim.patient_from_device)
+    out = tmp_path / "o.nii.gz"
+    rc = main(_recon(tmp_path / "d", out, "--refine", "clock_offset,cross_calibration,coil_maps",
+                     "--cross-calibration", str(tmp_path / "xw.txt"), "--clock-offset", "12.4"))
+    capsys.readouterr()
+    assert rc == 0
+    ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
+    joint = ref["joint_maps"]
+    assert "polynomial of order 4" in joint["model"] and joint["states"] >= 2 and joint["box_fraction"] == 0.9
+    fits = joint["fit_residuals"]  # two fit rounds at the steps' result, after each alternation's steps
+    assert len(fits) == 6 and fits[1] < fits[0] and fits[-1] < fits[0]
+    assert ref["timings_s"]["joint_maps_s"] > 0
+    better = joint["held_out_joint_result"] < joint["held_out_steps_result"] * (1 - 1e-3)
+    assert joint["used"] == (better and joint["held_out_z"] > 3.0)
+    assert not joint["used"]  # measured: z 0.8, the joint result's translation at a bound (5 mm)
+    kept = joint["steps_result"]
+    assert ref["delta"]["rotation_deg"] == kept["rotation_deg"] and ref["delta"]["clock_s"] == kept["clock_s"]
+    assert ref["delta"]["translation_mm"] == kept["translation_mm"]
+
+
 def test_resume_rewrites_a_missing_refined_calibration(still: Path, tmp_path: Path,
                                                        capsys: pytest.CaptureFixture[str]) -> None:
     from mocorecon.io.outputs import up_to_date
@@ -361,8 +397,8 @@ def test_refinement_of_an_r2_scan_uses_its_acs_lines(tmp_path: Path, monkeypatch
         seen.append((len(times), float(kw["clock_offset_s"])))
         return real_motion(times, *args, **kw)
 
-    def recon_spy(*args, **kw):  # the refinement's first recon has max_iterations 1
-        calls.append((kw["options"].max_iterations, kw.get("calibration") is not None))
+    def recon_spy(*args, **kw):  # the refinement's first recon stops after the coil model
+        calls.append((bool(kw.get("maps_only")), kw.get("calibration") is not None))
         return real_recon(*args, **kw)
 
     monkeypatch.setattr(run_mod, "readout_motion", motion_spy)
@@ -371,7 +407,8 @@ def test_refinement_of_an_r2_scan_uses_its_acs_lines(tmp_path: Path, monkeypatch
     capsys.readouterr()
     assert rc == 0
     ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
-    assert calls[0] == (1, True) and all(has_cal for _, has_cal in calls)  # the refinement's maps: ACS lines
+    assert calls[0] == (True, True) and all(has_cal for _, has_cal in calls)  # the refinement's maps: ACS lines
+    assert calls[1][0] is False  # the final recon: an image
     assert ref["residual"]["held_out_before"] < 0.5
     assert len(ref["identifiable"]) == 1  # the clock
     assert abs(ref["refined"]["clock_offset_s"] - 12.5) < 0.5 * abs(12.44 - 12.5)
@@ -503,6 +540,51 @@ def test_positions_skip_the_readouts_without_samples() -> None:
     g2, = torch.autograd.grad(loss2, th2)
     assert float(loss.detach()) == pytest.approx(float(loss2.detach()), rel=1e-12)
     np.testing.assert_allclose(g.numpy(), g2.numpy(), rtol=1e-9, atol=1e-15)
+
+
+def test_joint_maps_recover_scanner_fixed_polynomial_maps_posed_per_state() -> None:
+    """``coil_maps``: the maps are scanner-fixed polynomials ``C(u)`` (logical coordinates, mm)
+    that each motion state sees at its pose, ``C(B_s r)``. Data made with known such maps
+    (evaluated here directly at ``B_s r``) and a known image give them back by the linear
+    least-squares fit, at the states' poses at theta; and re-posed at another theta they follow
+    that theta's motion."""
+    from mocorecon.motion.states import pose_features
+    from mocorecon.refine import _PolynomialMaps
+
+    gen = torch.Generator().manual_seed(21)
+    prob = _two_state_problem(gen, 0.5, 0.6, data=False)
+    R, S = _SMALL_R, _SMALL_N[0]
+    theta = torch.tensor([0.3, 0.5, -0.2, 0.1, 0.4, 0.0, -0.3], dtype=torch.float64)
+    prob.state_features = pose_features(torch.stack([prob._motion(theta)[0], prob._motion(theta)[-1]]), 60.0)
+    rows, mask = torch.arange(R), torch.rand(R, S, generator=gen) > 0.2
+    poly = _PolynomialMaps(prob, theta, rows)
+    assert len(poly.powers) == 35 and len(poly.reps) == 2
+
+    def true_maps(th: torch.Tensor) -> torch.Tensor:  # (states, 2 coils, *N) at the states' poses
+        n = [np.arange(k) - k // 2 for k in _SMALL_N]
+        r0 = np.stack(np.meshgrid(*n, indexing="ij"), -1) * np.array([5.0, 5.0, 6.0])  # voxel centres, mm
+        out = []
+        for B in prob._motion(th)[poly.reps].numpy():
+            u = r0 @ B[:3, :3].T + B[:3, 3]  # scanner-frame (logical) positions of the voxels
+            c0 = 1.0 + 0.01 * u[..., 0] - 2e-4 * u[..., 1] * u[..., 2] + 1j * 3e-3 * u[..., 2]
+            c1 = (0.5 + 4e-3j * u[..., 1]) ** 2 - 1e-7 * u[..., 0] ** 4
+            out.append(np.stack([c0, c1]))
+        return torch.as_tensor(np.stack(out))
+
+    x = torch.randn(*_SMALL_N, dtype=torch.complex128, generator=gen)
+    prob.maps, prob.state_features = true_maps(theta), pose_features(prob._motion(theta)[poly.reps], 60.0)
+    st = prob.states(theta, rows, mask)
+    assert 0 < int(st.sum()) < len(st)  # both states in use
+    y = torch.zeros(2, R, S, dtype=torch.complex128)
+    y[:, mask] = prob.predict(x, *prob.positions(theta, rows, mask), st)
+    prob.y = y
+    poly.fit(theta, x, rows, mask)
+    fitted = poly.problem(theta)
+    # finufft at 1e-4 and float32 monomials
+    np.testing.assert_allclose(fitted.maps.numpy(), true_maps(theta).numpy(), atol=2e-4)
+    assert float(fitted.residual(theta, x, rows, mask)) < 1e-6
+    other = theta + torch.tensor([0.0, 2.0, 0.0, -1.0, 0.0, 1.0, 0.0], dtype=torch.float64)
+    np.testing.assert_allclose(poly.problem(other).maps.numpy(), true_maps(other).numpy(), atol=2e-4)
 
 
 def test_scan_vertex_is_the_parabolas_minimum_between_the_neighbours() -> None:

@@ -41,6 +41,18 @@ def test_iterations_and_tolerance_must_be_positive(dataset: Path, tmp_path: Path
     assert rc == 2 and key in err and "c.yaml" in err
 
 
+@pytest.mark.parametrize("extra, ok", [("refine: [coil_maps]\n", False), ("refine: [clock_offset, coil_maps]\n", True),
+                                       ("refine: cross_calibration,coil_maps\n", True), ("refine: [maps]\n", False)])
+def test_refine_takes_coil_maps_only_with_a_parameter(dataset: Path, tmp_path: Path, extra: str, ok: bool,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    path = _config(tmp_path, dataset, extra)
+    if ok:
+        assert "coil_maps" in load_config(path).refine
+        return
+    rc, err = one_line_error(["recon", path], capsys)
+    assert rc == 2 and "refine" in err and "c.yaml" in err
+
+
 def test_iterations_flag_zero(dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rc, err = one_line_error(["recon", dataset / "recon.yaml", "--iterations", "0", "--out", tmp_path / "o.nii.gz"],
                              capsys)

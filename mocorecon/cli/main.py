@@ -277,8 +277,8 @@ def _recon_parser(sub: Any) -> argparse.ArgumentParser:
                         f"energy; 0: off {d('coil_compression')}")
     g = p.add_argument_group("experimental")
     g.add_argument("--refine", metavar="WHAT",
-                   help="estimate from the data, comma-separated: clock_offset, cross_calibration "
-                        "(experimental; needs motion in the log)")
+                   help="estimate from the data, comma-separated: clock_offset, cross_calibration, and "
+                        "optionally coil_maps (the model's maps jointly, slow; experimental; needs motion in the log)")
     g.add_argument("--refined-calibration-out", metavar="FILE",
                    help="write the refined cross-calibration (4x4 text) here")
     g = p.add_argument_group("outputs")

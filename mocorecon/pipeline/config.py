@@ -265,11 +265,13 @@ def _check(key: str, value: Any, where: str, base: Path | None) -> Any:
     if key == "refine":
         items = value.split(",") if isinstance(value, str) else value
         if not isinstance(items, list) or not all(isinstance(v, str) for v in items):
-            raise bad("a list (or comma-separated string) of clock_offset, cross_calibration")
+            raise bad("a list (or comma-separated string) of clock_offset, cross_calibration, coil_maps")
         items = [v.strip().lower() for v in items if v.strip()]
-        unknown = [v for v in items if v not in ("clock_offset", "cross_calibration")]
+        unknown = [v for v in items if v not in ("clock_offset", "cross_calibration", "coil_maps")]
         if unknown:
-            raise bad(f"clock_offset and/or cross_calibration, not {', '.join(unknown)}")
+            raise bad(f"clock_offset and/or cross_calibration (and coil_maps), not {', '.join(unknown)}")
+        if "coil_maps" in items and not {"clock_offset", "cross_calibration"} & set(items):
+            raise bad("coil_maps is estimated with clock_offset or cross_calibration, not alone")
         return list(dict.fromkeys(items))
     if key == "reference_time":
         if value is None or value == "first_readout":

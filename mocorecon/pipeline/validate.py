@@ -312,7 +312,8 @@ def _accel_scenario(sc: Scenario, d: Path, sim: Any, metrics: dict[str, float]) 
         metrics["com_mf_mm"] = float(np.linalg.norm(support_centroid_mm(img, aff) - support_centroid_mm(mf, mf_aff)))
 
 
-def _refine_scenario(sc: Scenario, d: Path, sim: Any, metrics: dict[str, float]) -> None:
+def _refine_scenario(sc: Scenario, d: Path, sim: Any, metrics: dict[str, float],
+                     refine: tuple[str, ...] = ("clock_offset", "cross_calibration")) -> None:
     from ..io.tracking import write_cross_calibration
     from ..sim import numerics as nm
 
@@ -329,8 +330,7 @@ def _refine_scenario(sc: Scenario, d: Path, sim: Any, metrics: dict[str, float])
     un, _, _ = _recon(sim.config, d / "wrong_calibration.nii.gz", **wrong, **sc.recon)
     metrics["plain_before_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    img, _, stats = _recon(sim.config, d / "refined.nii.gz", **wrong, refine=["clock_offset", "cross_calibration"],
-                           **sc.recon)
+    img, _, stats = _recon(sim.config, d / "refined.nii.gz", **wrong, refine=list(refine), **sc.recon)
     metrics["refined_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()  # the same plain recon again (the same output): the reference brackets the refined recon
     _recon(sim.config, d / "wrong_calibration.nii.gz", **wrong, **sc.recon)
