@@ -82,8 +82,8 @@ phase; the NUFFT's derivative in its sample positions is
   Gauss-Newton steps (:func:`_joint_steps`) on the samples inside 90% of the grid's box. Its
   result replaces the steps' only if it predicts the held-out readouts significantly better,
   each with the maps fitted at it (:func:`_paired_z`); the held-out check against the start
-  follows as above. Measured (README, "Maps estimated jointly"): X nearer the truth at 32^3 and
-  64^3, at 15-30x the time of a plain recon.
+  follows as above. Measured (README, "Maps estimated jointly"): X nearer the truth at 32^3,
+  48^3 and 64^3 (the 64^3 image then meets its target), at 16-35x the time of a plain recon.
 """
 
 from __future__ import annotations
@@ -167,8 +167,10 @@ class RefinementResult:
         mm), its curvature and its standard deviation in those units: ``std_units`` at fixed
         ``x``, ``std_projected_units`` with ``x`` free (the larger, honest one).
     joint_maps : dict
-        With ``coil_maps`` in ``refine``: the jointly estimated maps' model, their states,
-        the alternations and the relative residual after each fit (empty otherwise).
+        With ``coil_maps`` in ``refine``: the jointly estimated maps' model, their states, the
+        alternations, the relative residual after each fit, the steps' and the joint result
+        (``clock_s``, ``rotation_deg``, ``translation_mm``), their held-out residuals and test,
+        and whether the joint result was ``used`` (empty otherwise).
     clock_search : dict
         The clock scan (empty when the clock is not refined): ``best_correction_s`` (where
         the local steps start), ``candidates_s`` (judged on the full grid), ``step_s``, and
