@@ -573,7 +573,8 @@ class _PolynomialMaps:
         self.coef: Tensor | None = None  # (C, P)
 
     def basis(self, B: Tensor) -> Tensor:
-        """The monomials (P, *box), float32, at one state's pose ``B`` (4, 4)."""
+        """The monomials (P, *box), float32, at one state's pose: ``B`` (4, 4) its logical-frame
+        motion (mm), the box's voxel centres ``r`` (reference frame, mm) moved to ``B r``."""
         r = ((self.u @ B[:3, :3].T + B[:3, 3]) / _MAP_SCALE_MM).to(torch.float32)
         b = torch.stack([r[:, 0] ** i * r[:, 1] ** j * r[:, 2] ** k for i, j, k in self.powers])
         return b.reshape(len(self.powers), *self.prob.im_size)
@@ -618,7 +619,8 @@ class _PolynomialMaps:
 def _joint_steps(poly: _PolynomialMaps, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, sub: np.ndarray,
                  bounds: np.ndarray, lam: float, steps: int, history: list[float],
                  progress: Any | None) -> tuple[Tensor, Tensor, float]:
-    """Exact variable-projection Gauss-Newton steps in the subspace ``sub`` (7, k) with the maps
+    """Exact variable-projection Gauss-Newton steps in theta (scaled units: 10 ms, deg, mm;
+    ``bounds`` (7,) in the same) in the subspace ``sub`` (7, k) with the maps
     re-posed at every theta: ``x`` re-fitted (:data:`_MAP_X_ITERATIONS` CG iterations, warm) at
     every trial, the curvature the projected problem's (:meth:`_Problem.reduced_curvature`,
     the Jacobian by central differences with the maps re-posed), the step doubled while the
@@ -677,23 +679,26 @@ def _joint_steps(poly: _PolynomialMaps, theta: Tensor, x: Tensor, rows: Tensor, 
 
 
 def _paired_z(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Tensor, train: Tensor, m_tr: Tensor,
-              hold: Tensor, m_ho: Tensor, lam: float) -> tuple[float, float, float, int]:
-    """The held-out test of theta_b against theta_a, each with its own problem (its own maps):
-    x fitted on the training samples ``m_tr`` of ``train`` from zero (:data:`_HELD_OUT_ITERATIONS`
-    CG iterations) for each, the residual of each held-out readout, and the paired statistic
-    over all of them (the maps differ, so every readout's prediction does): the mean of the log
-    of the residual ratios over its standard error. Returns (relative held-out residual at a,
-    at b, z, readouts tested)."""
+              hold: Tensor, m_ho: Tensor, lam: float,
+              tested: np.ndarray | None = None) -> tuple[float, float, float, int]:
+    """The held-out test of theta_b against theta_a, each with its own problem (the same one, or
+    each with its own maps): x fitted on the training samples ``m_tr`` of ``train`` from zero
+    (:data:`_HELD_OUT_ITERATIONS` CG iterations) for each, the residual of each held-out readout
+    (samples ``m_ho`` of ``hold``), and the paired statistic over the readouts ``tested`` (bool
+    over ``hold``; default: every one with samples): the mean of the log of the residual ratios
+    over its standard error. Per readout, the log of the ratio is scale-free, so the few readouts
+    at the k-space centre (most of the energy) do not set the scatter alone. Returns (relative
+    held-out residual at a, at b, z, readouts tested)."""
     with torch.no_grad():
         xa = prob_a.solve_x(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
         ra = prob_a.residual_per_readout(theta_a, xa, hold, m_ho)
         xb = prob_b.solve_x(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
         rb = prob_b.residual_per_readout(theta_b, xb, hold, m_ho)
     norm = prob_a.data_energy(hold, m_ho)
-    d = (torch.log(ra.clamp_min(1e-300)) - torch.log(rb.clamp_min(1e-300))).numpy()[m_ho.any(1).numpy()]
+    keep = m_ho.any(1).numpy() if tested is None else tested
+    d = (torch.log(ra.clamp_min(1e-300)) - torch.log(rb.clamp_min(1e-300))).numpy()[keep]
     z = float(d.mean() / max(d.std(ddof=1) / math.sqrt(len(d)), 1e-300)) if len(d) > 1 else 0.0
     return float(ra.sum()) / norm, float(rb.sum()) / norm, z, int(len(d))
-
 
 def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_times_s: Any, log_poses: Any,
                        cross_calibration: Any, clock_offset_s: float, reference_time_s: float,
@@ -1044,32 +1049,20 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         if progress is not None:
             progress(f"refine: joint maps {'used' if use_joint else 'not used'} (held-out z = {zj:.1f})")
         lap("joint_maps_s")
-    # held-out check on the full grid: x fitted on the training readouts for each theta
-    prob_f = full
-    # the samples inside the grid's box both before and after
-    m_tr = prob_f.in_band([theta0, theta], train, inside_f[train])
-    m_ho = prob_f.in_band([theta0, theta], hold, inside_f[hold])
-    with torch.no_grad():
-        x0 = prob_f.solve_x(theta0, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
-        r0 = prob_f.residual_per_readout(theta0, x0, hold, m_ho)
-        x1 = prob_f.solve_x(theta, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
-        r1 = prob_f.residual_per_readout(theta, x1, hold, m_ho)
-    norm = prob_f.data_energy(hold, m_ho)
-    before, after = float(r0.sum()) / norm, float(r1.sum()) / norm
+    # held-out check on the full grid: x fitted on the training readouts for each theta, on the
+    # samples inside the grid's box both before and after.
     # Paired test over the held-out readouts: the decrease must stand out of the readout-to-
     # readout scatter of the differences (z > held_out_z), not only be positive; noise fitted on
     # the training readouts lowers the held-out residual by chance about as often as it raises it.
     # Only the held-out readouts whose motion the refinement changes can tell the two apart
     # (a clock fix changes only the readouts during and near the moves); the others add the
     # scatter of two fits of x and nothing else, so the test is over the changed ones.
+    m_tr = full.in_band([theta0, theta], train, inside_f[train])
+    m_ho = full.in_band([theta0, theta], hold, inside_f[hold])
     with torch.no_grad():
-        moved = _displacement_mm(prob_f.motion(theta)[hold], prob_f.motion(theta0)[hold]).numpy()
+        moved = _displacement_mm(full.motion(theta)[hold], full.motion(theta0)[hold]).numpy()
     changed_rows = moved >= _HELD_OUT_MOVED_VOXELS * float(dv_full.min())
-    # Per readout, the log of the ratio of its residuals: scale-free, so the few readouts at the
-    # k-space centre (most of the energy) do not set the scatter alone.
-    d = (torch.log(r0.clamp_min(1e-300)) - torch.log(r1.clamp_min(1e-300))).numpy()[changed_rows]
-    n_ho = max(len(d), 1)
-    z = float(d.mean() / max(d.std(ddof=1) / math.sqrt(n_ho), 1e-300)) if len(d) > 1 else 0.0
+    before, after, z, n_tested = _paired_z(full, theta0, full, theta, train, m_tr, hold, m_ho, lam, changed_rows)
     lap("held_out_s")
     changed = bool((theta != theta0).any())
     accepted = changed and after < before * (1 - 1e-3) and z > held_out_z
@@ -1088,13 +1081,13 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         clock_search=clock_search,
         joint_maps=joint,
         residual={"held_out_before": before, "held_out_after": after, "held_out_z": z,
-                  "held_out_readouts": int(len(hold)), "held_out_readouts_tested": int(len(d)),
+                  "held_out_readouts": int(len(hold)), "held_out_readouts_tested": n_tested,
                   "training_history": history,
                   "reason": (f"accepted: lower held-out residual (z = {z:.1f})" if accepted else
                              "no identifiable direction" if not changed else
                              # too few readouts to test: the change is below what the image resolves
-                             f"rejected: the refinement moves {len(d)} held-out readout(s) by a tenth of a voxel or "
-                             "more (at least 2 needed for the test); the calibration is kept" if len(d) < 2 else
+                             f"rejected: the refinement moves {n_tested} held-out readout(s) by a tenth of a voxel or "
+                             "more (at least 2 needed for the test); the calibration is kept" if n_tested < 2 else
                              f"rejected: held-out residual not significantly lower (z = {z:.1f} <= {held_out_z:g})")},
         timings_s={**timings, "total_s": time.perf_counter() - t0},
     )
