@@ -79,11 +79,13 @@ phase; the NUFFT's derivative in its sample positions is
   above, the model's maps become scanner-fixed polynomials (:class:`_PolynomialMaps`, order 4,
   35 terms a coil) fitted by least squares jointly with ``x`` and posed at each motion state's
   pose at theta (the states follow theta), alternated with exact variable-projection
-  Gauss-Newton steps (:func:`_joint_steps`) on the samples inside 90% of the grid's box. Its
-  result replaces the steps' only if it predicts the held-out readouts significantly better,
-  each with the maps fitted at it (:func:`_paired_z`); the held-out check against the start
-  follows as above. Measured (README, "Maps estimated jointly"): X nearer the truth at 32^3,
-  48^3 and 64^3 (the 64^3 image then meets its target), at 16-35x the time of a plain recon.
+  Gauss-Newton steps (:func:`_joint_steps`; each trial's ``x`` from its linear response to the
+  step) on the samples inside 90% of the grid's box. Its result replaces the steps' only if it
+  predicts the held-out readouts significantly better, each with the maps fitted at it
+  (:func:`_paired_z`), and lies on no bound; the held-out check against the start follows as
+  above. Measured (README, "Maps estimated jointly"): X nearer the truth at 32^3, 48^3 and 64^3
+  (the 64^3 image then meets its target) and within 0.5 deg on 6 of 7 simulator seeds at 32^3
+  (the steps alone: 2 of 7), at 12-24x the time of a plain recon.
 """
 
 from __future__ import annotations
@@ -170,7 +172,8 @@ class RefinementResult:
         With ``coil_maps`` in ``refine``: the jointly estimated maps' model, their states, the
         alternations, the relative residual after each fit, the steps' and the joint result
         (``clock_s``, ``rotation_deg``, ``translation_mm``), their held-out residuals and test,
-        and whether the joint result was ``used`` (empty otherwise).
+        the parameters of the joint result on their bounds (``at_bound``: then it is not used), and
+        whether the joint result was ``used`` (empty otherwise).
     clock_search : dict
         The clock scan (empty when the clock is not refined): ``best_correction_s`` (where
         the local steps start), ``candidates_s`` (judged on the full grid), ``step_s``, and
@@ -407,6 +410,13 @@ class _Problem:
     def reduced_curvature(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int],
                           lam_rel: float, iterations: int = 10, h: float = 0.05,
                           J: Tensor | None = None) -> np.ndarray:
+        """Gauss-Newton curvature (f, f) of the variable-projection residual: the first output of
+        :meth:`reduced_curvature_and_response`."""
+        return self.reduced_curvature_and_response(theta, x, rows, mask, free, lam_rel, iterations, h, J)[0]
+
+    def reduced_curvature_and_response(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int],
+                                       lam_rel: float, iterations: int = 10, h: float = 0.05,
+                                       J: Tensor | None = None) -> tuple[np.ndarray, Tensor]:
         """Gauss-Newton curvature (f, f) of the variable-projection residual ``min_x ||E(theta) x
         - y||^2 / ||y||^2`` in the ``free`` parameters, at ``x`` (its minimiser at theta):
         ``2 Re (J^H J - (E^H J)^H (E^H E + lam)^-1 E^H J) / ||y||^2``, with ``J`` the Jacobian of
@@ -414,7 +424,8 @@ class _Problem:
         what re-solving ``x`` at every theta absorbs: the curvature at fixed ``x`` (the first
         term alone, :meth:`gauss_newton`) overstates the projected problem's several times over
         in the directions an image shift can mimic, and Newton steps with it fall that much
-        short."""
+        short. Also returns the solution's response ``W = (E^H E + lam)^-1 E^H J`` (f, *box): to
+        first order, ``x(theta + d) = x - sum_i d_i W_i`` (``d`` in scaled units)."""
         with torch.no_grad():
             J = self.jacobian(theta, x, rows, mask, free, h) if J is None else J  # (f, C, K)
             op = self.operator(theta, rows, mask)
@@ -424,7 +435,7 @@ class _Problem:
             bf, wf = (t.reshape(len(free), -1).to(torch.complex128) for t in (b, w))
             absorbed = 2 * (bf.conj() @ wf.T).real.numpy() / self.data_energy(rows, mask)
             H = self.gauss_newton(J, rows, mask) - absorbed
-        return 0.5 * (H + H.T)
+        return 0.5 * (H + H.T), w
 
 
 def _lowest_minima(v: np.ndarray, count: int) -> list[int]:
@@ -529,10 +540,19 @@ def _clock_on_full_grid(prob: _Problem, theta: Tensor, x: Tensor, rows: Tensor, 
 _MAP_ORDER = 4
 _MAP_SCALE_MM = 110.0
 #: The joint stage's settings: alternations of (maps fitted with x, exact steps), the rounds of
-#: each fit, CG iterations of x per round and per trial, steps per alternation.
+#: the first fit and of each later one (the maps change little between alternations), CG
+#: iterations of x per fit round and per trial (each trial warm-started at the linear response
+#: of x to the step, :func:`_joint_steps`), steps per alternation. Measured (README, "Maps
+#: estimated jointly"): 12 iterations a trial from the response instead of 20 from the last x,
+#: forward differences for the Jacobian, the curvature and response once, and one round for the
+#: later fits took the joint stage 33 / 126 / 461 s -> 19 / 64 / 281 s at 32^3 / 48^3 / 64^3, X's
+#: rotation error 0.20 / 0.13 / 0.69 -> 0.32 / 0.14 / 0.62 deg; 8 iterations from the response:
+#: 0.21 / 0.14 / 0.79 deg, 8 from the last x: 0.53 deg at 32^3.
 _MAP_ALTERNATIONS = 2
 _MAP_FIT_ROUNDS = 2
+_MAP_REFIT_ROUNDS = 1
 _MAP_X_ITERATIONS = 20
+_MAP_TRIAL_ITERATIONS = 12
 _MAP_STEPS = 3
 #: The 90% box: the joint stage's samples lie within this fraction of the grid's k-space box on
 #: every axis (measured: the grid models a rotated sample near its edge poorly; README,
@@ -616,53 +636,80 @@ class _PolynomialMaps:
             self.coef = torch.linalg.solve(G + ridge, rhs).T.contiguous()
 
 
-def _joint_steps(poly: _PolynomialMaps, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, sub: np.ndarray,
-                 bounds: np.ndarray, lam: float, steps: int, history: list[float],
-                 progress: Any | None) -> tuple[Tensor, Tensor, float]:
+def _linear_response(x: Tensor, W: Tensor | None, d: Tensor) -> Tensor:
+    """``x - sum_i d_i W_i``: the image (*box) at a step ``d`` (f,) of theta, to first order,
+    from the response ``W`` (f, *box) of :meth:`_Problem.reduced_curvature_and_response` (``x`` itself
+    without one)."""
+    if W is None:
+        return x
+    return x - torch.einsum("f,f...->...", d.to(torch.float32).to(W.dtype), W)
+
+
+def _joint_trial(poly: _PolynomialMaps, theta: Tensor, x: Tensor, W: Tensor | None, free: list[int], cand: Tensor,
+                 rows: Tensor, mask: Tensor, lam: float) -> tuple[Tensor, Tensor, float]:
+    """A trial of :func:`_joint_steps`: ``x`` fitted at ``cand`` with the maps posed there
+    (:data:`_MAP_TRIAL_ITERATIONS` CG iterations from ``x``'s linear response to the step from
+    theta). Returns (cand, its x, its relative residual)."""
+    x0 = _linear_response(x, W, (cand - theta)[free])
+    x_c, fc = poly.problem(cand).fit(cand, rows, mask, x0, lam, _MAP_TRIAL_ITERATIONS)
+    return cand, x_c, fc
+
+
+def _joint_steps(poly: _PolynomialMaps, theta: Tensor, x: Tensor, f: float, rows: Tensor, mask: Tensor,
+                 sub: np.ndarray, bounds: np.ndarray, lam: float, steps: int, history: list[float],
+                 progress: Any | None, reuse: dict[str, Any]) -> tuple[Tensor, Tensor, float]:
     """Exact variable-projection Gauss-Newton steps in theta (scaled units: 10 ms, deg, mm;
-    ``bounds`` (7,) in the same) in the subspace ``sub`` (7, k) with the maps
-    re-posed at every theta: ``x`` re-fitted (:data:`_MAP_X_ITERATIONS` CG iterations, warm) at
-    every trial, the curvature the projected problem's (:meth:`_Problem.reduced_curvature`,
-    the Jacobian by central differences with the maps re-posed), the step doubled while the
-    residual falls (up to 4x) or halved until it does. Measured (README): the shipped steps'
-    4 warm CG iterations a trial stop them short; these reach the minimum."""
+    ``bounds`` (7,) in the same) in the subspace ``sub`` (7, k) with the maps re-posed at every
+    theta, from ``x`` fitted at theta (relative residual ``f``): the curvature the projected
+    problem's (:meth:`_Problem.reduced_curvature_and_response`, the Jacobian by forward differences
+    with the maps re-posed) and ``x``'s response to theta, computed at the first alternation's
+    first step and kept in ``reuse`` for every later step (measured: X the same within 0.06 deg
+    on three seeds at 32^3, with one of the two curvature solves); ``x`` re-fitted at every trial
+    (:data:`_MAP_TRIAL_ITERATIONS` CG iterations) from its linear response to the step
+    (:func:`_linear_response`: ``x`` follows theta, so a few iterations converge it); the step
+    doubled while the residual falls (up to 4x) or halved until it does. Measured (README): the
+    shipped steps' 4 iterations a trial from the last ``x`` stop them short; these reach the
+    minimum."""
     free = [i for i in range(7) if np.abs(sub[i]).max() > 0]
     Bs = sub[free]
-    x, f = poly.problem(theta).fit(theta, rows, mask, x, lam, _MAP_X_ITERATIONS)
     h = 0.05
+    W: Tensor | None = None
+    Hp = np.zeros((len(free), len(free)))
     for it in range(steps):
         q = poly.problem(theta)
         with torch.no_grad():
             st = q.states(theta, rows, mask)
+            p0 = q.predict(x, *q.positions(theta, rows, mask), st)
             cols = []
             for i in free:
                 e = torch.zeros_like(theta)
                 e[i] = h
-                pm = [poly.problem(t).predict(x, *q.positions(t, rows, mask), st) for t in (theta + e, theta - e)]
-                cols.append((pm[0] - pm[1]) / (2 * h))
+                cols.append((poly.problem(theta + e).predict(x, *q.positions(theta + e, rows, mask), st) - p0) / h)
             J = torch.stack(cols)
-            if it == 0:  # the projected curvature once (7 more CG solves); the later steps reuse it
-                Hp = q.reduced_curvature(theta, x, rows, mask, free, lam, iterations=6, J=J)
-            r = q.predict(x, *q.positions(theta, rows, mask), st) - q.y[:, rows][:, mask]
+            if it == 0 and "Hp" in reuse:  # from an earlier alternation
+                Hp, W = reuse["Hp"], reuse["W"]
+            elif it == 0:  # the projected curvature and x's response once (7 CG solves); the later steps reuse them
+                Hp, W = q.reduced_curvature_and_response(theta, x, rows, mask, free, lam, iterations=6, J=J)
+                reuse.update(Hp=Hp, W=W)
+            r = p0 - q.y[:, rows][:, mask]
             g = 2 * (J.reshape(len(free), -1).conj().to(torch.complex128) @ r.reshape(-1).to(torch.complex128)).real
             g = g.numpy() / q.data_energy(rows, mask)
         Hz = Bs.T @ Hp @ Bs
         Hz = 0.5 * (Hz + Hz.T) + 1e-9 * max(float(np.abs(np.diag(Hz)).max()), 1e-300) * np.eye(Bs.shape[1])
         step = torch.as_tensor(sub @ -np.linalg.solve(Hz, Bs.T @ g))
         lo, hi = -torch.as_tensor(bounds), torch.as_tensor(bounds)
+
         best: tuple[Tensor, Tensor, float] | None = None
         for t in (1.0, 2.0, 4.0):
-            cand = torch.clamp(theta + t * step, lo, hi)
-            x_c, fc = poly.problem(cand).fit(cand, rows, mask, x, lam, _MAP_X_ITERATIONS)
-            if fc >= (best[2] if best is not None else f):
+            out = _joint_trial(poly, theta, x, W, free, torch.clamp(theta + t * step, lo, hi), rows, mask, lam)
+            if out[2] >= (best[2] if best is not None else f):
                 break
-            best = (cand, x_c, fc)
+            best = out
         if best is None:
             for t in (0.5, 0.25, 0.125):
-                cand = torch.clamp(theta + t * step, lo, hi)
-                x_c, fc = poly.problem(cand).fit(cand, rows, mask, x, lam, _MAP_X_ITERATIONS)
-                if fc < f:
-                    best = (cand, x_c, fc)
+                out = _joint_trial(poly, theta, x, W, free, torch.clamp(theta + t * step, lo, hi), rows, mask, lam)
+                if out[2] < f:
+                    best = out
                     break
         if best is None:
             break
@@ -1013,8 +1060,9 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         poly = _PolynomialMaps(full, theta, train)
         theta_s, x_j, fit_res = theta, x_full, []
         shipped: _Problem | None = None
+        reuse: dict[str, Any] = {}  # the projected curvature and x's response, from the first alternation
         for a in range(_MAP_ALTERNATIONS + 1):
-            for _ in range(_MAP_FIT_ROUNDS):
+            for _ in range(_MAP_FIT_ROUNDS if a == 0 else _MAP_REFIT_ROUNDS):
                 poly.fit(theta, x_j, train, m_j)
                 x_j, r_fit = poly.problem(theta).fit(theta, train, m_j, x_j, lam, _MAP_X_ITERATIONS)
                 fit_res.append(r_fit)
@@ -1022,17 +1070,21 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 shipped = poly.problem(theta_s)  # the maps fitted at the steps' result
             if a == _MAP_ALTERNATIONS:
                 break  # the last fit: the maps at the final theta, for the test below
-            theta, x_j, _ = _joint_steps(poly, theta, x_j, train, m_j, basis, bounds, lam, _MAP_STEPS, history,
-                                         progress)
+            theta, x_j, _ = _joint_steps(poly, theta, x_j, r_fit, train, m_j, basis, bounds, lam, _MAP_STEPS,
+                                         history, progress, reuse)
         # The joint result replaces the steps' result only if it predicts the held-out readouts
         # significantly better, each with the maps fitted at it (a paired test over all of them).
-        # Measured at 16^3: the joint stage ran X's translation to its bounds (z = 2.0: kept out);
-        # at 32^3 z = 5.0 (used)
+        # Measured on the validation case's captured inputs: z = 5.3 / 4.7 / 10.0 at 32^3 / 48^3 /
+        # 64^3 (used)
         assert shipped is not None
         m_tr_j = full.in_band([theta_s, theta], train, inside_f[train])
         m_ho_j = full.in_band([theta_s, theta], hold, inside_f[hold])
         hs, hj, zj, nj = _paired_z(shipped, theta_s, poly.problem(theta), theta, train, m_tr_j, hold, m_ho_j, lam)
-        use_joint = bool((theta != theta_s).any()) and hj < hs * (1 - 1e-3) and zj > held_out_z
+        # A result on a bound is not a minimum the data found but where the box stopped the steps
+        # (measured at 16^3: X's rotation and translation run to their 5 deg / 5 mm bounds and the
+        # clock 200 ms away, held-out z 2.7): it is not used, whatever the test says.
+        at_bound = [n for n, v, b in zip(_NAMES, theta.numpy(), bounds) if abs(v) >= b * (1 - 1e-9)]
+        use_joint = bool((theta != theta_s).any()) and hj < hs * (1 - 1e-3) and zj > held_out_z and not at_bound
         th_s, th_j = (theta_s * torch.as_tensor(_SCALE)).numpy(), (theta * torch.as_tensor(_SCALE)).numpy()
         joint = {"model": f"polynomial of order {_MAP_ORDER} in the logical coordinates ({len(poly.powers)} terms "
                           "a coil), scanner-fixed, posed at each motion state's pose at theta",
@@ -1043,7 +1095,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                  "joint_result": {"clock_s": float(th_j[0]), "rotation_deg": np.degrees(th_j[1:4]).tolist(),
                                   "translation_mm": th_j[4:].tolist()},
                  "held_out_steps_result": hs, "held_out_joint_result": hj, "held_out_z": zj,
-                 "held_out_readouts_tested": nj}
+                 "held_out_readouts_tested": nj, "at_bound": at_bound}
         if not use_joint:
             theta = theta_s
         if progress is not None:

@@ -186,8 +186,21 @@ def test_reduced_curvature_is_the_hessian_of_the_projected_residual() -> None:
     with torch.no_grad():
         x0 = torch.from_numpy(np.linalg.solve(dense(zero).conj().T @ dense(zero) + lam * np.eye(x_true.numel()),
                                               dense(zero).conj().T @ y).reshape(N))
-    H = prob.reduced_curvature(zero, x0, rows, mask, free, lam_rel, iterations=200)
+    H, W = prob.reduced_curvature_and_response(zero, x0, rows, mask, free, lam_rel, iterations=200)
     h = 0.05
+
+    def solved(theta: torch.Tensor) -> np.ndarray:
+        with torch.no_grad():
+            E = dense(theta)
+        return np.linalg.solve(E.conj().T @ E + lam * np.eye(E.shape[1]), E.conj().T @ y)
+
+    # the response of the solution, x(theta) ~ x0 - sum_i theta_i W_i (the joint stage's warm start),
+    # against central differences of the exact solves (measured: 2-3e-4 apart)
+    for a, i in enumerate(free):
+        e = torch.zeros(7, dtype=torch.float64)
+        e[i] = h
+        dx = (solved(e) - solved(-e)) / (2 * h)
+        assert np.linalg.norm(-W[a].reshape(-1).numpy() - dx) < 2e-3 * np.linalg.norm(dx), (i, W[a], dx)
     ref = np.zeros((3, 3))
     for a, i in enumerate(free):
         for b, j in enumerate(free):
@@ -327,8 +340,9 @@ def test_refinement_with_joint_maps_records_them_and_guards_the_result(tmp_path:
     16^3 (three sudden moves; X 3 deg / 3 mm and the clock 100 ms off): the maps are estimated
     jointly (their fit residual falls from round to round) and the sidecar says how. The joint
     result replaces the steps' only if it predicts the held-out readouts significantly better,
-    each with the maps fitted at it. Measured here: the joint stage runs X's translation to its
-    bounds on this coarse grid, and the test keeps the steps' result."""
+    each with the maps fitted at it, and never when it lies on a bound. Measured here: the joint
+    stage runs X's rotation and translation to their bounds on this coarse grid, and the steps'
+    result is kept."""
     from mocorecon.io.tracking import write_cross_calibration
     from mocorecon.pipeline import validate as V
     from mocorecon.sim import numerics as nm
@@ -346,12 +360,13 @@ def test_refinement_with_joint_maps_records_them_and_guards_the_result(tmp_path:
     ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
     joint = ref["joint_maps"]
     assert "polynomial of order 4" in joint["model"] and joint["states"] >= 2 and joint["box_fraction"] == 0.9
-    fits = joint["fit_residuals"]  # two fit rounds at the steps' result, after each alternation's steps
-    assert len(fits) == 6 and fits[1] < fits[0] and fits[-1] < fits[0]
+    fits = joint["fit_residuals"]  # two fit rounds at the steps' result, one after each alternation's steps
+    assert len(fits) == 4 and fits[1] < fits[0] and fits[-1] < fits[0]
     assert ref["timings_s"]["joint_maps_s"] > 0
     better = joint["held_out_joint_result"] < joint["held_out_steps_result"] * (1 - 1e-3)
-    assert joint["used"] == (better and joint["held_out_z"] > 3.0)
-    assert not joint["used"]  # measured: z 0.8, the joint result's translation at a bound (5 mm)
+    assert joint["used"] == (better and joint["held_out_z"] > 3.0 and not joint["at_bound"])
+    # measured: the joint result's rotation and translation at their bounds (5 deg, 5 mm), z 2.7
+    assert joint["at_bound"] and not joint["used"]
     kept = joint["steps_result"]
     assert ref["delta"]["rotation_deg"] == kept["rotation_deg"] and ref["delta"]["clock_s"] == kept["clock_s"]
     assert ref["delta"]["translation_mm"] == kept["translation_mm"]
