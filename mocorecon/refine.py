@@ -698,7 +698,6 @@ def _joint_steps(poly: _PolynomialMaps, theta: Tensor, x: Tensor, f: float, rows
         Hz = 0.5 * (Hz + Hz.T) + 1e-9 * max(float(np.abs(np.diag(Hz)).max()), 1e-300) * np.eye(Bs.shape[1])
         step = torch.as_tensor(sub @ -np.linalg.solve(Hz, Bs.T @ g))
         lo, hi = -torch.as_tensor(bounds), torch.as_tensor(bounds)
-
         best: tuple[Tensor, Tensor, float] | None = None
         for t in (1.0, 2.0, 4.0):
             out = _joint_trial(poly, theta, x, W, free, torch.clamp(theta + t * step, lo, hi), rows, mask, lam)
