@@ -10,7 +10,7 @@ from __future__ import annotations
 __all__ = [
     "BACKENDS", "CHOICES", "COIL_MAPS_FRAMES", "COIL_MAP_METHODS", "COIL_MODES", "DENSITY_COMPENSATIONS", "DEVICES",
     "KSPACE_SIGNS",
-    "OUT_OF_RANGE", "PRECONDITIONERS", "TRACKING_FORMATS", "TRAJECTORY_UNITS",
+    "OUT_OF_RANGE", "PRECONDITIONERS", "REFINABLE", "TRACKING_FORMATS", "TRAJECTORY_UNITS",
 ]
 
 #: NUFFT backends (``auto``: the fastest one installed for the device).
@@ -39,6 +39,10 @@ DENSITY_COMPENSATIONS = ("auto", "none", "pipe_menon", "ramp")
 
 #: CG preconditioner (:mod:`mocorecon.operators.preconditioner`).
 PRECONDITIONERS = ("none", "circulant")
+
+#: What the calibration refinement can estimate (``refine``; :mod:`mocorecon.refine`): the
+#: parameters, and ``coil_maps`` (with at least one of them) for the model's maps jointly.
+REFINABLE = ("clock_offset", "cross_calibration", "coil_maps")
 
 #: Config key -> allowed values.
 CHOICES: dict[str, tuple[str, ...]] = {

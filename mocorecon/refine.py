@@ -110,12 +110,11 @@ from .motion.states import pose_features
 from .operators.encoding import EncodingOperator
 from .operators.nufft import nufft_forward, resolve_backend
 from .operators.support import box_of_maps
+from .options import REFINABLE
 from .solvers.cg import cg
 
 __all__ = ["RefinementResult", "clock_candidates", "refine_calibration", "REFINABLE"]
 
-#: What can be refined.
-REFINABLE = ("clock_offset", "cross_calibration", "coil_maps")
 #: theta's scaling: one unit is 10 ms, 1 deg or 1 mm.
 _SCALE = np.array([0.01] + [math.radians(1.0)] * 3 + [1.0] * 3)
 #: The held-out test is over the readouts whose motion the refinement moves by at least this

@@ -26,7 +26,7 @@ from typing import Any
 import yaml
 
 from ..errors import ConfigError
-from ..options import CHOICES
+from ..options import CHOICES, REFINABLE
 
 __all__ = ["ReconConfig", "load_config", "load_batch", "config_from_dict", "BatchJob", "CONFIG_KEYS",
            "parse_override", "read_yaml", "MAX_CONFIG_BYTES", "MAX_OVERRIDE_BYTES"]
@@ -265,9 +265,9 @@ def _check(key: str, value: Any, where: str, base: Path | None) -> Any:
     if key == "refine":
         items = value.split(",") if isinstance(value, str) else value
         if not isinstance(items, list) or not all(isinstance(v, str) for v in items):
-            raise bad("a list (or comma-separated string) of clock_offset, cross_calibration, coil_maps")
+            raise bad(f"a list (or comma-separated string) of {', '.join(REFINABLE)}")
         items = [v.strip().lower() for v in items if v.strip()]
-        unknown = [v for v in items if v not in ("clock_offset", "cross_calibration", "coil_maps")]
+        unknown = [v for v in items if v not in REFINABLE]
         if unknown:
             raise bad(f"clock_offset and/or cross_calibration (and coil_maps), not {', '.join(unknown)}")
         if "coil_maps" in items and not {"clock_offset", "cross_calibration"} & set(items):
