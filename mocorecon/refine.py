@@ -213,6 +213,13 @@ def _rigid(theta: Tensor) -> Tensor:
     return torch.cat([top, out[3:]], dim=0)
 
 
+def _nearest_states(B: Tensor, state_features: Tensor) -> Tensor:
+    """The motion state (index into ``state_features``, (n_states, 6): pose features at 60 mm)
+    nearest to each readout's logical-frame motion ``B`` (r, 4, 4), mm: (r,)."""
+    with torch.no_grad():
+        return torch.cdist(pose_features(B, 60.0), state_features).argmin(1)
+
+
 class _Problem:
     """The data-consistency residual of one volume as a function of theta and x."""
 
@@ -253,10 +260,8 @@ class _Problem:
         """Motion state (index into ``maps``) of every sample ``mask`` of ``rows`` at theta."""
         if self.state_features is None or self.maps.shape[0] == 1:
             return torch.zeros(int(mask.sum()), dtype=torch.long)
-        with torch.no_grad():
-            f = pose_features(self.motion(theta.detach())[rows], 60.0)
-            st = torch.cdist(f, self.state_features).argmin(1)
-        return st[:, None].expand(-1, mask.shape[1])[mask]
+        return _nearest_states(self.motion(theta.detach())[rows], self.state_features)[:, None].expand(
+            -1, mask.shape[1])[mask]
 
     def predict(self, x: Tensor, om: Tensor, phi: Tensor, st: Tensor) -> Tensor:
         """``E(theta) x`` (C, K) at the positions and phases of :meth:`positions`, each readout
@@ -616,11 +621,11 @@ class _PolynomialMaps:
         """The coefficients (C, P) by linear least squares at theta and x (*box): each state's
         monomials times x through its NUFFT (one transform per monomial) give the design."""
         with torch.no_grad():
-            f = pose_features(self.prob.motion(theta)[rows], 60.0)
-            st = torch.cdist(f, pose_features(self.prob.motion(theta)[self.reps], 60.0)).argmin(1)
-            states = st[:, None].expand(-1, mask.shape[1])[mask]  # as :meth:`problem`'s
+            motion = self.prob.motion(theta)
+            poses = motion[self.reps]
+            st = _nearest_states(motion[rows], pose_features(poses, 60.0))  # as :meth:`problem`'s
+            states = st[:, None].expand(-1, mask.shape[1])[mask]
             om, phi = self.prob.positions(theta, rows, mask)
-            poses = self.prob.motion(theta)[self.reps]
             A = torch.zeros(len(self.powers), om.shape[1], dtype=self.prob.y.dtype)
             for s, B in enumerate(poses):
                 sel = torch.nonzero(states == s).flatten()
@@ -636,7 +641,8 @@ class _PolynomialMaps:
 
 
 def _linear_response(x: Tensor, W: Tensor | None, d: Tensor) -> Tensor:
-    """``x - sum_i d_i W_i``: the image (*box) at a step ``d`` (f,) of theta, to first order,
+    """``x - sum_i d_i W_i``: the image (*box) at a step ``d`` (f,) of theta's free parameters
+    (scaled units: 10 ms, deg, mm), to first order,
     from the response ``W`` (f, *box) of :meth:`_Problem.reduced_curvature_and_response` (``x`` itself
     without one)."""
     if W is None:
