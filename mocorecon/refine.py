@@ -109,6 +109,7 @@ from .motion.interpolation import PoseLog
 from .motion.states import pose_features
 from .operators.encoding import EncodingOperator
 from .operators.nufft import nufft_forward, resolve_backend
+from .operators.preconditioner import circulant_preconditioner
 from .operators.support import box_of_maps
 from .options import REFINABLE
 from .solvers.cg import cg
@@ -128,6 +129,7 @@ _SCAN_ITERATIONS = 6
 _TRIAL_ITERATIONS = 4
 #: CG iterations of each of the held-out check's two fits of x (from zero).
 _HELD_OUT_ITERATIONS = 12
+_HELD_OUT_PRECONDITION = False
 #: finufft tolerance of the model's predictions (the residual, its gradient and curvature):
 #: measured on the validation case, 1e-4 instead of 1e-6 (complex64's floor, about 3e-6 here)
 #: makes the refinement 11% faster (three paired runs: 9.2 against 10.4 s) and moves X by
@@ -370,15 +372,18 @@ class _Problem:
         return self.fit(theta, rows, mask, x0, lam_rel, iterations, residual=False)[0]
 
     def fit(self, theta: Tensor, rows: Tensor, mask: Tensor, x0: Tensor | None, lam_rel: float,
-            iterations: int, residual: bool = True) -> tuple[Tensor, float]:
+            iterations: int, residual: bool = True, precondition: bool = False) -> tuple[Tensor, float]:
         """:meth:`solve_x` and the relative residual :meth:`residual` of its x (NaN without
-        ``residual``), from the same operator: its positions, states and NUFFT plans serve both."""
+        ``residual``), from the same operator: its positions, states and NUFFT plans serve both.
+        ``precondition``: CG with the circulant preconditioner of the operator's Toeplitz kernels
+        (:func:`_preconditioner`)."""
         with torch.no_grad():
             op = self.operator(theta, rows, mask)
             y = self.y[:, rows][:, mask]
             rhs = op.adjoint(y)
             lam = lam_rel * int(mask.sum())
-            x = cg(lambda v: op.normal(v) + lam * v, rhs, x0=x0, max_iterations=iterations, tolerance=1e-6).x
+            x = cg(lambda v: op.normal(v) + lam * v, rhs, x0=x0, max_iterations=iterations, tolerance=1e-6,
+                   preconditioner=_preconditioner(op, lam) if precondition else None).x
             if not residual:
                 return x, math.nan
             return x, float(self.relative(op.forward(x), y))
@@ -420,7 +425,8 @@ class _Problem:
 
     def reduced_curvature_and_response(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int],
                                        lam_rel: float, iterations: int = 10, h: float = 0.05,
-                                       J: Tensor | None = None) -> tuple[np.ndarray, Tensor]:
+                                       J: Tensor | None = None,
+                                       precondition: bool = False) -> tuple[np.ndarray, Tensor]:
         """Gauss-Newton curvature (f, f) of the variable-projection residual ``min_x ||E(theta) x
         - y||^2 / ||y||^2`` in the ``free`` parameters, at ``x`` (its minimiser at theta):
         ``2 Re (J^H J - (E^H J)^H (E^H E + lam)^-1 E^H J) / ||y||^2``, with ``J`` the Jacobian of
@@ -435,11 +441,27 @@ class _Problem:
             op = self.operator(theta, rows, mask)
             b = op.adjoint(J)  # (f, *box)
             lam = lam_rel * int(mask.sum())
-            w = cg(lambda v: op.normal(v) + lam * v, b, max_iterations=iterations, tolerance=1e-4, batch_ndim=1).x
+            w = cg(lambda v: op.normal(v) + lam * v, b, max_iterations=iterations, tolerance=1e-4, batch_ndim=1,
+                   preconditioner=_preconditioner(op, lam) if precondition else None).x
             bf, wf = (t.reshape(len(free), -1).to(torch.complex128) for t in (b, w))
             absorbed = 2 * (bf.conj() @ wf.T).real.numpy() / self.data_energy(rows, mask)
             H = self.gauss_newton(J, rows, mask) - absorbed
         return 0.5 * (H + H.T), w
+
+
+#: The floor of the circulant preconditioner's eigenvalues, a fraction of the largest
+#: (measured at 32^3: 0.1 converges a little faster than the recon's 0.01).
+_PRECONDITIONER_FLOOR = 0.1
+
+
+def _preconditioner(op: EncodingOperator, lam: float) -> Any:
+    """T. Chan's circulant preconditioner of ``op``'s normal operator plus ``lam`` (absolute)
+    (:func:`~mocorecon.operators.preconditioner.circulant_preconditioner`, from the Toeplitz
+    kernels the normal operator uses anyway; two FFTs on the image grid an iteration, against
+    two per coil and state on the 2x grid). Measured on the 64^3 validation case's fits from a
+    nearby theta's x: 6 preconditioned iterations leave half the residual's excess over the
+    converged one that 12 plain iterations do."""
+    return circulant_preconditioner(op.toeplitz_normal().kernels, op.im_size, lam, floor=_PRECONDITIONER_FLOOR)
 
 
 def _lowest_minima(v: np.ndarray, count: int) -> list[int]:
@@ -551,13 +573,18 @@ _MAP_SCALE_MM = 110.0
 #: forward differences for the Jacobian, the curvature and response once, and one round for the
 #: later fits took the joint stage 33 / 126 / 461 s -> 19 / 64 / 281 s at 32^3 / 48^3 / 64^3, X's
 #: rotation error 0.20 / 0.13 / 0.69 -> 0.32 / 0.14 / 0.62 deg; 8 iterations from the response:
-#: 0.21 / 0.14 / 0.79 deg, 8 from the last x: 0.53 deg at 32^3.
+#: 0.21 / 0.14 / 0.79 deg, 8 from the last x: 0.53 deg at 32^3. Every CG solve of the stage is
+#: preconditioned (:data:`_MAP_PRECONDITION`, :func:`_preconditioner`; session 18, on the
+#: captured inputs): X 0.32 / 0.14 / 0.62 -> 0.22 / 0.14 / 0.45 deg, the joint stage 20 -> 18 s at
+#: 32^3 and 281 -> 238 s at 64^3; with 6 iterations a trial and 10 a round instead it took 16 /
+#: 43 / 177 s, but X at 64^3 ended 0.89 deg off (the valley is flat there).
 _MAP_ALTERNATIONS = 2
 _MAP_FIT_ROUNDS = 2
 _MAP_REFIT_ROUNDS = 1
 _MAP_X_ITERATIONS = 20
 _MAP_TRIAL_ITERATIONS = 12
 _MAP_STEPS = 3
+_MAP_PRECONDITION = True
 #: The 90% box: the joint stage's samples lie within this fraction of the grid's k-space box on
 #: every axis (measured: the grid models a rotated sample near its edge poorly; README,
 #: "The grid's edge, the flat valley, and where the path stops").
@@ -595,6 +622,7 @@ class _PolynomialMaps:
                 reps.append(int(rows[idx[torch.cdist(f[idx], f[idx].mean(0, keepdim=True)).argmin()]]))
         self.reps = torch.as_tensor(reps)
         self.coef: Tensor | None = None  # (C, P)
+        self._posed: dict[bytes, _Problem] = {}  # the last thetas' problems (a step's trial is the next step's start)
 
     def basis(self, B: Tensor) -> Tensor:
         """The monomials (P, *box), float32, at one state's pose: ``B`` (4, 4) its logical-frame
@@ -604,8 +632,12 @@ class _PolynomialMaps:
         return b.reshape(len(self.powers), *self.prob.im_size)
 
     def problem(self, theta: Tensor) -> _Problem:
-        """The problem with the maps posed at theta's state poses (its states follow them)."""
+        """The problem with the maps posed at theta's state poses (its states follow them); the
+        last two thetas' are kept until the next :meth:`fit`."""
         assert self.coef is not None
+        key = theta.detach().numpy().tobytes()
+        if key in self._posed:
+            return self._posed[key]
         out = copy.copy(self.prob)
         poses = self.prob.motion(theta)[self.reps].detach()
         re, im = self.coef.real.to(torch.float32), self.coef.imag.to(torch.float32)
@@ -615,6 +647,7 @@ class _PolynomialMaps:
             maps.append(torch.complex(re @ b, im @ b).reshape(-1, *self.prob.im_size))
         out.maps = torch.stack(maps).to(self.prob.maps.dtype)
         out.state_features = pose_features(poses, 60.0)
+        self._posed = {**dict(list(self._posed.items())[-1:]), key: out}
         return out
 
     def fit(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor) -> None:
@@ -638,6 +671,7 @@ class _PolynomialMaps:
             rhs = A.conj() @ self.prob.y[:, rows][:, mask].to(torch.complex128).T  # (P, C)
             ridge = 1e-9 * float(torch.diagonal(G).real.mean()) * torch.eye(len(self.powers), dtype=G.dtype)
             self.coef = torch.linalg.solve(G + ridge, rhs).T.contiguous()
+            self._posed = {}
 
 
 def _linear_response(x: Tensor, W: Tensor | None, d: Tensor) -> Tensor:
@@ -656,7 +690,7 @@ def _joint_trial(poly: _PolynomialMaps, theta: Tensor, x: Tensor, W: Tensor | No
     (:data:`_MAP_TRIAL_ITERATIONS` CG iterations from ``x``'s linear response to the step from
     theta). Returns (cand, its x, its relative residual)."""
     x0 = _linear_response(x, W, (cand - theta)[free])
-    x_c, fc = poly.problem(cand).fit(cand, rows, mask, x0, lam, _MAP_TRIAL_ITERATIONS)
+    x_c, fc = poly.problem(cand).fit(cand, rows, mask, x0, lam, _MAP_TRIAL_ITERATIONS, precondition=_MAP_PRECONDITION)
     return cand, x_c, fc
 
 
@@ -694,7 +728,8 @@ def _joint_steps(poly: _PolynomialMaps, theta: Tensor, x: Tensor, f: float, rows
             if it == 0 and "Hp" in reuse:  # from an earlier alternation
                 Hp, W = reuse["Hp"], reuse["W"]
             elif it == 0:  # the projected curvature and x's response once (7 CG solves); the later steps reuse them
-                Hp, W = q.reduced_curvature_and_response(theta, x, rows, mask, free, lam, iterations=6, J=J)
+                Hp, W = q.reduced_curvature_and_response(theta, x, rows, mask, free, lam, iterations=6, J=J,
+                                                         precondition=_MAP_PRECONDITION)
                 reuse.update(Hp=Hp, W=W)
             r = p0 - q.y[:, rows][:, mask]
             g = 2 * (J.reshape(len(free), -1).conj().to(torch.complex128) @ r.reshape(-1).to(torch.complex128)).real
@@ -741,9 +776,9 @@ def _paired_z(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Tens
     at the k-space centre (most of the energy) do not set the scatter alone. Returns (relative
     held-out residual at a, at b, z, readouts tested)."""
     with torch.no_grad():
-        xa = prob_a.solve_x(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
+        xa = prob_a.fit(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, False, _HELD_OUT_PRECONDITION)[0]
         ra = prob_a.residual_per_readout(theta_a, xa, hold, m_ho)
-        xb = prob_b.solve_x(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
+        xb = prob_b.fit(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, False, _HELD_OUT_PRECONDITION)[0]
         rb = prob_b.residual_per_readout(theta_b, xb, hold, m_ho)
     norm = prob_a.data_energy(hold, m_ho)
     keep = m_ho.any(1).numpy() if tested is None else tested
@@ -1068,7 +1103,8 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         for a in range(_MAP_ALTERNATIONS + 1):
             for _ in range(_MAP_FIT_ROUNDS if a == 0 else _MAP_REFIT_ROUNDS):
                 poly.fit(theta, x_j, train, m_j)
-                x_j, r_fit = poly.problem(theta).fit(theta, train, m_j, x_j, lam, _MAP_X_ITERATIONS)
+                x_j, r_fit = poly.problem(theta).fit(theta, train, m_j, x_j, lam, _MAP_X_ITERATIONS,
+                                                     precondition=_MAP_PRECONDITION)
                 fit_res.append(r_fit)
             if a == 0:
                 shipped = poly.problem(theta_s)  # the maps fitted at the steps' result

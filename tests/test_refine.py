@@ -600,6 +600,40 @@ def test_joint_maps_recover_scanner_fixed_polynomial_maps_posed_per_state() -> N
     assert float(fitted.residual(theta, x, rows, mask)) < 1e-6
     other = theta + torch.tensor([0.0, 2.0, 0.0, -1.0, 0.0, 1.0, 0.0], dtype=torch.float64)
     np.testing.assert_allclose(poly.problem(other).maps.numpy(), true_maps(other).numpy(), atol=2e-4)
+    # the posed problems are kept for the last two thetas, and dropped by a new fit
+    assert poly.problem(theta) is fitted and poly.problem(other.clone()) is poly.problem(other)
+    poly.fit(theta, 2 * x, rows, mask)  # the same data, twice the image: half the maps
+    np.testing.assert_allclose(poly.problem(theta).maps.numpy(), 0.5 * true_maps(theta).numpy(), atol=2e-4)
+
+
+def test_preconditioned_fit_converges_to_the_same_solution() -> None:
+    """The joint stage's fits run CG with the circulant preconditioner of the operator's Toeplitz
+    kernels: it changes the path, not the solution. Both against a dense solve of ``(E^H E +
+    lam) x = E^H y`` (the explicit encoding matrix, two motion states)."""
+    from mocorecon.motion.states import pose_features
+
+    gen = torch.Generator().manual_seed(17)
+    prob = _two_state_problem(gen, 0.4, 0.5, data=True)
+    R, S = _SMALL_R, _SMALL_N[0]
+    theta = torch.tensor([0.2, -0.4, 0.3, 0.0, 0.5, -0.2, 0.1], dtype=torch.float64)
+    prob.state_features = pose_features(torch.stack([prob._motion(theta)[0], prob._motion(theta)[-1]]), 60.0)
+    rows, mask = torch.arange(R), torch.rand(R, S, generator=gen) > 0.3
+    st = prob.states(theta, rows, mask)
+    assert 0 < int(st.sum()) < len(st)
+    om, phi = prob.positions(theta, rows, mask)
+    grids = torch.meshgrid(*[torch.arange(n, dtype=torch.float64) - n // 2 for n in prob.im_size], indexing="ij")
+    u = torch.stack([g.reshape(-1) for g in grids])
+    F = torch.exp(-1j * (om.T @ u)) * torch.exp(-1j * phi)[:, None]  # (K, V)
+    E = torch.cat([F * prob.maps[st, c].reshape(len(st), -1) for c in range(prob.maps.shape[1])]).numpy()
+    yv = prob.y[:, rows][:, mask].reshape(-1).numpy()
+    lam_rel = 1e-2
+    lam = lam_rel * int(mask.sum())
+    exact = np.linalg.solve(E.conj().T @ E + lam * np.eye(E.shape[1]), E.conj().T @ yv)
+    for precondition in (False, True):
+        x, r = prob.fit(theta, rows, mask, None, lam_rel, 300, precondition=precondition)
+        err = np.linalg.norm(x.reshape(-1).numpy() - exact) / np.linalg.norm(exact)
+        assert err < 1e-3, (precondition, err)  # finufft at 1e-4
+        assert r == pytest.approx(float(np.linalg.norm(E @ exact - yv) ** 2 / np.linalg.norm(yv) ** 2), rel=1e-3)
 
 
 def test_scan_vertex_is_the_parabolas_minimum_between_the_neighbours() -> None:
