@@ -129,7 +129,6 @@ _SCAN_ITERATIONS = 6
 _TRIAL_ITERATIONS = 4
 #: CG iterations of each of the held-out check's two fits of x (from zero).
 _HELD_OUT_ITERATIONS = 12
-_HELD_OUT_PRECONDITION = False
 #: finufft tolerance of the model's predictions (the residual, its gradient and curvature):
 #: measured on the validation case, 1e-4 instead of 1e-6 (complex64's floor, about 3e-6 here)
 #: makes the refinement 11% faster (three paired runs: 9.2 against 10.4 s) and moves X by
@@ -776,9 +775,9 @@ def _paired_z(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Tens
     at the k-space centre (most of the energy) do not set the scatter alone. Returns (relative
     held-out residual at a, at b, z, readouts tested)."""
     with torch.no_grad():
-        xa = prob_a.fit(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, False, _HELD_OUT_PRECONDITION)[0]
+        xa = prob_a.solve_x(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
         ra = prob_a.residual_per_readout(theta_a, xa, hold, m_ho)
-        xb = prob_b.fit(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, False, _HELD_OUT_PRECONDITION)[0]
+        xb = prob_b.solve_x(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
         rb = prob_b.residual_per_readout(theta_b, xb, hold, m_ho)
     norm = prob_a.data_energy(hold, m_ho)
     keep = m_ho.any(1).numpy() if tested is None else tested
