@@ -66,7 +66,10 @@ phase; the NUFFT's derivative in its sample positions is
   to send the first coarse step from the scan's best clock into the next basin (-120 to -208
   ms for a true -100 ms).
   (A translation of ``X`` enters the motion only through ``(I - R) t``; without motion nothing
-  is identifiable.) The sidecar reports the directions and their uncertainty.
+  is identifiable.) A direction is also left at its start when no change along it within the
+  bounds moves at least 2 held-out readouts by a tenth of a voxel (:func:`_held_out_reach`):
+  the held-out test could never judge it. The sidecar reports the directions and their
+  uncertainty (``identifiable``), and the ones left (``not_identifiable``).
 - **Safeguards**: every 10th readout is held out; the refined theta is accepted only if it
   lowers the held-out residual significantly: a paired test over the held-out readouts whose
   motion the refinement changes (by at least a tenth of a voxel; a clock fix changes only
@@ -167,7 +170,12 @@ class RefinementResult:
     identifiable : list of dict
         Each refined direction (a unit vector over the 7 parameters, in units of 10 ms, deg,
         mm), its curvature and its standard deviation in those units: ``std_units`` at fixed
-        ``x``, ``std_projected_units`` with ``x`` free (the larger, honest one).
+        ``x``, ``std_projected_units`` with ``x`` free (the larger, honest one), and
+        ``held_out_readouts_reached``: how many held-out readouts a change along it within the
+        bounds moves by a tenth of a voxel (at least 2, or the held-out test could not judge it).
+    not_identifiable : list of dict
+        The directions left at their start: ``direction``, ``std_units`` (from 0.5 up, or ...)
+        and ``held_out_readouts_reached`` (... fewer than 2).
     joint_maps : dict
         With ``coil_maps`` in ``refine``: the jointly estimated maps' model, their states, the
         alternations, the relative residual after each fit, the steps' and the joint result
@@ -191,6 +199,7 @@ class RefinementResult:
     refined: dict[str, Any]
     delta: dict[str, Any]
     identifiable: list[dict[str, Any]] = field(default_factory=list)
+    not_identifiable: list[dict[str, Any]] = field(default_factory=list)
     clock_search: dict[str, Any] = field(default_factory=dict)
     joint_maps: dict[str, Any] = field(default_factory=dict)
     residual: dict[str, Any] = field(default_factory=dict)
@@ -199,7 +208,8 @@ class RefinementResult:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (for the sidecar)."""
         return {"accepted": self.accepted, "initial": self.initial, "refined": self.refined, "delta": self.delta,
-                "identifiable": self.identifiable, "clock_search": self.clock_search,
+                "identifiable": self.identifiable, "not_identifiable": self.not_identifiable,
+                "clock_search": self.clock_search,
                 **({"joint_maps": self.joint_maps} if self.joint_maps else {}), "residual": self.residual,
                 "timings_s": self.timings_s,
                 "cross_calibration_used": self.cross_calibration.tolist(),
@@ -502,6 +512,25 @@ def _displacement_mm(B: Tensor, B_ref: Tensor) -> Tensor:
     """How far (mm, at 60 mm from the centre) the logical-frame motions ``B`` (r, 4, 4) move
     each readout from ``B_ref`` (r, 4, 4): the pose features of ``B B_ref^-1``."""
     return torch.linalg.vector_norm(pose_features(B @ torch.linalg.inv(B_ref), 60.0), dim=1)
+
+
+def _held_out_reach(prob: _Problem, theta: Tensor, hold: Tensor, free: list[int], v: np.ndarray, bounds: np.ndarray,
+                    dv: Tensor) -> int:
+    """How many held-out readouts ``hold`` the largest change of theta along ``v`` (over the
+    ``free`` parameters, scaled units) within ``bounds`` (7,) moves by at least
+    :data:`_HELD_OUT_MOVED_VOXELS` of the smallest voxel side ``dv`` (mm), either way: the
+    readouts the held-out test could judge a change along ``v`` on."""
+    d = np.zeros(7)
+    d[free] = v
+    big = np.abs(d) > 1e-9
+    if not big.any():
+        return 0
+    step = float(np.min(bounds[big] / np.abs(d[big])))
+    with torch.no_grad():
+        ref = prob.motion(theta)[hold].clone()
+        counts = [int((_displacement_mm(prob.motion(theta + sign * step * torch.as_tensor(d))[hold], ref)
+                       >= _HELD_OUT_MOVED_VOXELS * float(dv.min())).sum()) for sign in (1.0, -1.0)]
+    return max(counts)
 
 
 def _clock_displacement_mm(prob: _Problem, theta: Tensor, rows: Tensor, clocks: np.ndarray) -> Tensor:
@@ -874,6 +903,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         t_mark[0] = now
 
     identifiable: list[dict[str, Any]] = []
+    not_identifiable: list[dict[str, Any]] = []
     clock_search: dict[str, Any] = {}
     basis = None
     x_full: Tensor | None = None  # x of the full grid's steps
@@ -911,7 +941,18 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             sigma2 = prob.noise_variance(theta, x_tr, train, m_tr)
             evals, evecs = np.linalg.eigh(H) if free else (np.zeros(0), np.zeros((0, 0)))
             std = np.sqrt(2 * sigma2 / np.clip(evals, 1e-300, None))
-            keep = std < identifiable_std
+            # and only those along which a change within the bounds can be judged by the held-out
+            # test (it moves at least 2 held-out readouts by a tenth of a voxel): the curvature is
+            # the noise's verdict, and small motion leaves X's directions all but blind to the
+            # model's error (measured on the outside data's moderate motion, up to 6.5 deg: from X
+            # 3 deg off, X ran to its bounds, 8.7 deg off, with no held-out readout moved by a tenth
+            # of a voxel; the calibration was kept, but as "not testable" after the fact)
+            reach = np.array([_held_out_reach(full, theta, hold, free, evecs[:, i], bounds, dv_full)
+                              for i in range(len(evals))], dtype=int)
+            keep = (std < identifiable_std) & (reach >= 2)
+            not_identifiable = [{"direction": dict(zip(_NAMES, np.round(np.eye(7)[:, free] @ evecs[:, i], 4).tolist())),
+                                 "std_units": float(std[i]), "held_out_readouts_reached": int(reach[i])}
+                                for i in np.nonzero(~keep)[0]]
             # the uncertainty along each refined direction with x free (the projected problem's
             # curvature, below the fixed-x one that selects the directions and sets the steps)
             Hp = prob.reduced_curvature(theta, x_tr, train, m_tr, free, lam, J=J0) if keep.any() else np.zeros((0, 0))
@@ -921,7 +962,8 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 c_proj = float(evecs[:, i] @ Hp @ evecs[:, i])
                 identifiable.append({"direction": dict(zip(_NAMES, np.round(basis[:, j], 4).tolist())),
                                      "curvature": float(evals[i]), "std_units": float(std[i]),
-                                     "std_projected_units": float(np.sqrt(2 * sigma2 / max(c_proj, 1e-300)))})
+                                     "std_projected_units": float(np.sqrt(2 * sigma2 / max(c_proj, 1e-300))),
+                                     "held_out_readouts_reached": int(reach[i])})
             if progress is not None:
                 progress(f"refine: {int(keep.sum())} of {len(free)} directions identifiable")
         assert basis is not None
@@ -1169,6 +1211,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         delta={"clock_s": float(th[0]), "rotation_deg": np.degrees(th[1:4]).tolist(),
                "translation_mm": th[4:].tolist()},
         identifiable=identifiable,
+        not_identifiable=not_identifiable,
         clock_search=clock_search,
         joint_maps=joint,
         residual={"held_out_before": before, "held_out_after": after, "held_out_z": z,

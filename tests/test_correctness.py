@@ -402,6 +402,45 @@ def test_outside_data_with_shipped_defaults(tmp_path) -> None:
     assert still.stats["prewhitened"] and moving.stats["motion_correction"]
 
 
+@pytest.mark.skipif(not OUTSIDE.exists(), reason="../shared/data/outside is absent")
+def test_outside_data_refinement_never_makes_the_image_worse(tmp_path) -> None:
+    """The calibration refinement on data written independently of mocorecon (moderate motion,
+    up to 6.5 deg, mostly a slow drift about one axis), from the true calibration and from one
+    3 deg / 3 mm and 100 ms off: whatever it finds, the image it leads to is no worse than the
+    one without it. Measured: from the truth, the model (Walsh maps from the moving data) puts
+    X 7.2 deg away at a held-out z of 2.3 (the image there: 0.083 against 0.057); both are
+    rejected, so both images are the unrefined ones."""
+    import json
+
+    import nibabel as nib
+    from scipy.spatial.transform import Rotation
+
+    d = OUTSIDE / "axial-moving"
+    meta = json.loads((d / "meta.json").read_text())
+    X = np.loadtxt(d / "xcal.txt")
+    dX = np.eye(4)
+    dX[:3, :3] = Rotation.from_rotvec(np.radians(3.0) * np.array([1.0, -2.0, 0.5]) / math.sqrt(5.25)).as_matrix()
+    dX[:3, 3] = np.array([2.0, -1.5, 1.6]) * 3.0 / math.sqrt(4 + 2.25 + 2.56)
+    np.savetxt(tmp_path / "wrong.txt", dX @ X)
+    still = reconstruct({"kspace": str(OUTSIDE / "axial-still" / "scan.h5"), "output": str(tmp_path / "s.nii.gz")},
+                        write=True)
+    del still
+    S = np.abs(np.asarray(nib.load(str(tmp_path / "s.nii.gz")).dataobj))
+    for name, xcal, clock in (("true", d / "xcal.txt", meta["clock_offset_s"]),
+                              ("wrong", tmp_path / "wrong.txt", meta["clock_offset_s"] + 0.1)):
+        err = {}
+        for refine in ([], ["clock_offset", "cross_calibration"]):
+            out = tmp_path / f"{name}_{len(refine)}.nii.gz"
+            res = reconstruct({"kspace": str(d / "scan.h5"), "tracking": str(d / "tracking.csv"),
+                               "cross_calibration": str(xcal), "clock_offset": clock, "output": str(out),
+                               **({"refine": refine} if refine else {})}, write=True)
+            err[len(refine)] = nrmse(np.abs(np.asarray(nib.load(str(out)).dataobj)), S)
+            if refine:
+                ref = res.stats["refinement"]
+                assert "reason" in ref["residual"] and isinstance(ref["not_identifiable"], list)
+        assert err[2] <= 1.02 * err[0], (name, err)
+
+
 # ----------------------------------------------------------------------------- validate
 
 

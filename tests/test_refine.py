@@ -685,3 +685,37 @@ def test_in_band_keeps_the_samples_whose_moved_positions_stay_inside_the_grid() 
     assert moved.mean() == pytest.approx(0.3, abs=0.05)
     assert (~expected & mask.numpy()).sum() > 30  # the rotation takes corners out of the box
     np.testing.assert_array_equal(got, expected)
+
+
+def test_held_out_reach_counts_the_readouts_a_change_within_the_bounds_moves() -> None:
+    """A direction is refined only if a change along it within the bounds moves at least 2
+    held-out readouts by a tenth of a voxel (:func:`mocorecon.refine._held_out_reach`). One
+    move of 8 deg about the axis (0, 0.6, 0.8) halfway through the scan: X's translation along
+    that axis leaves every motion as it is (it enters only through ``(I - R) t``); across it,
+    the 5 mm bound moves each readout after the move by ``|(I - R) t|`` = 0.70 mm (above a
+    tenth of the 5 mm voxel) and none before it."""
+    from scipy.spatial.transform import Rotation
+
+    from mocorecon.refine import _held_out_reach
+
+    gen = torch.Generator().manual_seed(3)
+    prob = _two_state_problem(gen, 0.5, 0.6, data=False)
+    R = _SMALL_R
+    rows = torch.arange(R)
+    hold = rows[rows % 10 == 5]
+    zero = torch.zeros(7, dtype=torch.float64)
+    bounds = np.array([50.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0])
+    dv = prob.dv
+    axis = np.array([0.0, 0.6, 0.8])
+    assert _held_out_reach(prob, zero, hold, [4, 5, 6], axis, bounds, dv) == 0
+    Rm = Rotation.from_rotvec(np.radians(8.0) * axis).as_matrix()
+    across = np.array([1.0, 0.0, 0.0])
+    assert np.linalg.norm((np.eye(3) - Rm) @ (5.0 * across)) == pytest.approx(0.70, abs=0.01)
+    t = (torch.linspace(0.0, 1.0, R, dtype=torch.float64))[hold].numpy()
+    after, during = int((t >= 0.6).sum()), int(((t > 0.5) & (t < 0.6)).sum())
+    n = _held_out_reach(prob, zero, hold, [4, 5, 6], across, bounds, dv)
+    assert after >= 2 and after <= n <= after + during
+    # the clock: +-0.5 s moves the readouts near the move, within half a second of it
+    n_clock = _held_out_reach(prob, zero, hold, [0], np.array([1.0]), bounds, dv)
+    assert int(((t > 0.5) & (t < 0.6)).sum()) <= n_clock and n_clock >= 2
+    assert _held_out_reach(prob, zero, hold, [4, 5, 6], np.zeros(3), bounds, dv) == 0
