@@ -41,7 +41,11 @@ phase; the NUFFT's derivative in its sample positions is
   then the others' residual at that ``x``); its candidates are judged as above and the clock's
   identifiability is checked on the full grid at the choice (:func:`_clock_on_full_grid`; the
   sidecar's ``clock_search.full_grid_std_units`` and an ``identifiable`` entry with ``grid:
-  full``), or the clock is left at its start. The coarse steps leave that clock alone.
+  full``), or the clock is left at its start. The coarse steps leave that clock alone. Under
+  continuous motion every readout moves with the clock and none is left to fit ``x`` to: with
+  fewer than half of the training readouts unmoved, the coarse grid's scan runs as usual
+  (``clock_search.scan_grid``; measured on the outside data's slow drift: the clock 289 ms off
+  before, 3 ms after).
 - **Samples inside the grid**: each stage fits the samples whose positions at its start lie
   inside the grid's k-space box, with 2% slack (:meth:`_Problem.in_band`; the recon keeps those
   inside the box); the clock candidates, those inside at every candidate; the held-out check,
@@ -75,7 +79,12 @@ phase; the NUFFT's derivative in its sample positions is
   motion the refinement changes (by at least a tenth of a voxel; a clock fix changes only
   those near the moves), on the log of the ratio of each readout's residuals (mean over
   its standard error, ``z > held_out_z = 3``). Bounds: +-5 deg and +-5 mm on ``dX``, +-0.5 s
-  on the clock.
+  on the clock. A refined X with any parameter within 95% of its bound goes back to its start
+  (likewise the clock), and the rest is tested alone (``residual.at_bound``,
+  ``reset_to_start``, ``path_result``): the box stopped a path, the data found no minimum there
+  (measured on the outside data, from X 3 deg off: X ran to 5 deg on one axis, 6.1 deg from the
+  truth, and the test, carried by the clock's genuine fix, accepted it; the image got worse).
+  Widen the bounds if the calibration may be that far off.
 - **Stop**: when theta changes by less than 0.01 deg / 0.01 mm / 0.1 ms, or after
   ``outer_iterations``.
 - **Maps estimated jointly** (opt-in, ``coil_maps`` in ``refine``; slow): after the steps
@@ -546,20 +555,30 @@ def _clock_displacement_mm(prob: _Problem, theta: Tensor, rows: Tensor, clocks: 
     return out
 
 
+#: The anchored scan needs this fraction of the training readouts unmoved by every clock of the
+#: scan (its ``x`` is fitted to them alone); with fewer, the coarse grid's scan runs instead.
+_ANCHOR_MIN_FRACTION = 0.5
+
+
 def _anchored_scan(prob: _Problem, theta: Tensor, rows: Tensor, mask: Tensor, clocks: np.ndarray, lam: float,
-                   dv: Tensor) -> Callable[[float], float]:
+                   dv: Tensor) -> Callable[[float], float] | None:
     """The clock scan on the full grid when the coarse grid cannot see the clock: ``x`` fitted
     once (:data:`_HELD_OUT_ITERATIONS` CG iterations from zero, samples ``mask`` (r, S) of ``rows``) to
     the readouts whose motion no clock of ``clocks`` (every clock the scan may take, scaled
     units) moves by a hundredth of a voxel, then, at each clock, the relative residual of the others
     at that fixed ``x`` (one prediction, no fit); ``dv`` (3,) mm. Returns ``scan(clock) ->
-    residual`` (clock in scaled units).
+    residual`` (clock in scaled units), or None when fewer than :data:`_ANCHOR_MIN_FRACTION` of
+    ``rows`` are unmoved: under continuous motion every readout moves with the clock (measured on
+    the outside data's slow drift: all of them, so ``x`` was fitted to nothing, the scan ran to
+    its bound and X followed, 5.5 deg off; README, "Data we did not shape").
 
     Variable projection (re-fitting ``x`` at every clock, as on the coarse grid) would cost a
     full-grid fit per clock. Held out of the fit, the clock-sensitive readouts cannot bias it
     towards the clock it was fitted at (fitted to every readout, ``x`` makes the fixed-``x``
     residual lowest at that clock: measured on the validation case)."""
     moved = _clock_displacement_mm(prob, theta, rows, clocks) >= 0.01 * float(dv.min())
+    if float((~moved).double().mean()) < _ANCHOR_MIN_FRACTION:
+        return None
     thetas = [torch.cat([theta.new_tensor([float(c)]), theta[1:]]) for c in clocks]
     m_fit = prob.in_band([theta], rows, mask & ~moved[:, None])
     x = prob.solve_x(theta, rows, m_fit, None, lam, _HELD_OUT_ITERATIONS)
@@ -792,6 +811,16 @@ def _joint_steps(poly: _PolynomialMaps, theta: Tensor, x: Tensor, f: float, rows
     return theta, x, f
 
 
+#: A refined parameter within this fraction of its bound counts as on it.
+_NEAR_BOUND = 0.95
+
+
+def _near_bound(theta: Tensor, bounds: np.ndarray) -> list[str]:
+    """The names of theta's parameters (scaled units) within :data:`_NEAR_BOUND` of their
+    ``bounds`` (7,)."""
+    return [n for n, v, b in zip(_NAMES, theta.numpy(), bounds) if abs(v) >= _NEAR_BOUND * b]
+
+
 def _paired_z(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Tensor, train: Tensor, m_tr: Tensor,
               hold: Tensor, m_ho: Tensor, lam: float,
               tested: np.ndarray | None = None) -> tuple[float, float, float, int]:
@@ -996,9 +1025,12 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             # every other step first, then the steps beside its three best local minima
             step_u = clock_search_step_s / _SCALE[0]
             c2 = np.arange(-bounds[0], bounds[0] + 1e-9, 2 * step_u)
+            scan_grid = "coarse"
             if clock_flat:
                 every = np.arange(-bounds[0], bounds[0] + 1e-9, step_u)  # every clock the scan may take
-                scan = _anchored_scan(full, theta, train, inside_f[train], every, lam, dv_full)
+                anchored = _anchored_scan(full, theta, train, inside_f[train], every, lam, dv_full)
+                scan_grid = "coarse" if anchored is None else "full, anchored"
+                scan = scan if anchored is None else anchored
             v2 = np.array([scan(c) for c in c2])
             found: dict[float, float] = {float(c2[i]): float(v2[i]) for i in range(len(v2))}
             for i in _lowest_minima(v2, 3):
@@ -1028,7 +1060,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             x_full_start = best[2]
             theta = theta.clone()
             theta[0] = best[1]
-            clock_search = {"best_correction_s": best[1] * _SCALE[0],
+            clock_search = {"best_correction_s": best[1] * _SCALE[0], "scan_grid": scan_grid,
                             "candidates_s": [c * _SCALE[0] for c in at],
                             "step_s": clock_search_step_s,
                             "scan_corrections_s": [float(c) * _SCALE[0] for c in cs],
@@ -1164,8 +1196,8 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         # A result on a bound is not a minimum the data found but where the box stopped the steps
         # (measured at 16^3: X's rotation and translation run to their 5 deg / 5 mm bounds and the
         # clock 200 ms away, held-out z 2.7): it is not used, whatever the test says.
-        at_bound = [n for n, v, b in zip(_NAMES, theta.numpy(), bounds) if abs(v) >= b * (1 - 1e-9)]
-        use_joint = bool((theta != theta_s).any()) and hj < hs * (1 - 1e-3) and zj > held_out_z and not at_bound
+        at_bound_j = _near_bound(theta, bounds)
+        use_joint = bool((theta != theta_s).any()) and hj < hs * (1 - 1e-3) and zj > held_out_z and not at_bound_j
         th_s, th_j = (theta_s * torch.as_tensor(_SCALE)).numpy(), (theta * torch.as_tensor(_SCALE)).numpy()
         joint = {"model": f"polynomial of order {_MAP_ORDER} in the logical coordinates ({len(poly.powers)} terms "
                           "a coil), scanner-fixed, posed at each motion state's pose at theta",
@@ -1176,7 +1208,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                  "joint_result": {"clock_s": float(th_j[0]), "rotation_deg": np.degrees(th_j[1:4]).tolist(),
                                   "translation_mm": th_j[4:].tolist()},
                  "held_out_steps_result": hs, "held_out_joint_result": hj, "held_out_z": zj,
-                 "held_out_readouts_tested": nj, "at_bound": at_bound}
+                 "held_out_readouts_tested": nj, "at_bound": at_bound_j}
         if not use_joint:
             theta = theta_s
         if progress is not None:
@@ -1190,6 +1222,19 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     # Only the held-out readouts whose motion the refinement changes can tell the two apart
     # (a clock fix changes only the readouts during and near the moves); the others add the
     # scatter of two fits of x and nothing else, so the test is over the changed ones.
+    # A refined X (or clock) on or near its bound is where the box stopped a path the model's
+    # error drove, not a minimum the data found (measured on the outside data's slow drift, from
+    # X 3 deg off: X ran to 5 deg on one axis, 6.1 deg from the truth, and the held-out test,
+    # carried by the clock's genuine fix, accepted it: the image 0.082 against 0.072 without the
+    # refinement): that part goes back to its start, and the rest is tested alone.
+    at_bound = _near_bound(theta, bounds)
+    th_path = (theta * torch.as_tensor(_SCALE)).numpy()
+    reset = (["cross_calibration"] if any(n != "clock_offset_s" for n in at_bound) else []) + \
+        (["clock_offset"] if "clock_offset_s" in at_bound else [])
+    if any(n != "clock_offset_s" for n in at_bound):
+        theta = torch.cat([theta[:1], theta0[1:]])
+    if "clock_offset_s" in at_bound:
+        theta = torch.cat([theta0[:1], theta[1:]])
     m_tr = full.in_band([theta0, theta], train, inside_f[train])
     m_ho = full.in_band([theta0, theta], hold, inside_f[hold])
     with torch.no_grad():
@@ -1217,7 +1262,13 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         residual={"held_out_before": before, "held_out_after": after, "held_out_z": z,
                   "held_out_readouts": int(len(hold)), "held_out_readouts_tested": n_tested,
                   "training_history": history,
-                  "reason": (f"accepted: lower held-out residual (z = {z:.1f})" if accepted else
+                  **({"at_bound": at_bound, "reset_to_start": reset,
+                      "path_result": {"clock_s": float(th_path[0]), "rotation_deg": np.degrees(th_path[1:4]).tolist(),
+                                      "translation_mm": th_path[4:].tolist()}} if at_bound else {}),
+                  "reason": (f"{' and '.join(reset)} left at the start ({', '.join(at_bound)} within "
+                             f"{_NEAR_BOUND:.0%} of the bounds); " if at_bound else "") +
+                            (f"accepted: lower held-out residual (z = {z:.1f})" if accepted else
+                             "no change left to test" if not changed and at_bound else
                              "no identifiable direction" if not changed else
                              # too few readouts to test: the change is below what the image resolves
                              f"rejected: the refinement moves {n_tested} held-out readout(s) by a tenth of a voxel or "

@@ -342,7 +342,7 @@ def test_refinement_with_joint_maps_records_them_and_guards_the_result(tmp_path:
     result replaces the steps' only if it predicts the held-out readouts significantly better,
     each with the maps fitted at it, and never when it lies on a bound. Measured here: the joint
     stage runs X's rotation and translation to their bounds on this coarse grid, and the steps'
-    result is kept."""
+    result is kept; its X is on a bound too, so X is left at its start."""
     from mocorecon.io.tracking import write_cross_calibration
     from mocorecon.pipeline import validate as V
     from mocorecon.sim import numerics as nm
@@ -368,8 +368,16 @@ def test_refinement_with_joint_maps_records_them_and_guards_the_result(tmp_path:
     # measured: the joint result's rotation and translation at their bounds (5 deg, 5 mm), z 2.7
     assert joint["at_bound"] and not joint["used"]
     kept = joint["steps_result"]
-    assert ref["delta"]["rotation_deg"] == kept["rotation_deg"] and ref["delta"]["clock_s"] == kept["clock_s"]
-    assert ref["delta"]["translation_mm"] == kept["translation_mm"]
+    # the steps' result is kept, and it too has X's rotation on a bound on this coarse grid
+    # (measured: -5.0 deg about z): X goes back to its start and the clock alone is tested
+    res = ref["residual"]
+    path = res["path_result"]
+    assert path["rotation_deg"] == kept["rotation_deg"] and path["clock_s"] == kept["clock_s"]
+    assert path["translation_mm"] == kept["translation_mm"]
+    assert res["at_bound"] and res["reset_to_start"] == ["cross_calibration"]
+    assert ref["delta"]["rotation_deg"] == [0.0, 0.0, 0.0] and ref["delta"]["translation_mm"] == [0.0, 0.0, 0.0]
+    assert ref["delta"]["clock_s"] == kept["clock_s"]
+    assert res["reason"].startswith("cross_calibration left at the start")
 
 
 def test_resume_rewrites_a_missing_refined_calibration(still: Path, tmp_path: Path,
@@ -719,3 +727,21 @@ def test_held_out_reach_counts_the_readouts_a_change_within_the_bounds_moves() -
     n_clock = _held_out_reach(prob, zero, hold, [0], np.array([1.0]), bounds, dv)
     assert int(((t > 0.5) & (t < 0.6)).sum()) <= n_clock and n_clock >= 2
     assert _held_out_reach(prob, zero, hold, [4, 5, 6], np.zeros(3), bounds, dv) == 0
+
+
+def test_anchored_scan_needs_readouts_no_clock_moves() -> None:
+    """The full grid's clock scan fits ``x`` to the readouts that no clock of the scan moves. A
+    move over 5% of the scan and clocks within 50 ms leave most of them (a scan function);
+    clocks within 0.5 s move 94% of them, too few are left (None: the coarse grid's scan runs
+    instead; on the outside data's drift none was left, ``x`` was fitted to nothing and the scan
+    ran to its bound)."""
+    from mocorecon.refine import _anchored_scan
+
+    R, S = _SMALL_R, _SMALL_N[0]
+    rows, zero = torch.arange(R), torch.zeros(7, dtype=torch.float64)
+    mask = torch.ones(R, S, dtype=torch.bool)
+    clocks = np.linspace(-5.0, 5.0, 11)  # +-50 ms
+    short = _two_state_problem(torch.Generator().manual_seed(1), 0.45, 0.5, data=True)
+    scan = _anchored_scan(short, zero, rows, mask, clocks, 1e-3, short.dv)
+    assert scan is not None and math.isfinite(scan(0.0))
+    assert _anchored_scan(short, zero, rows, mask, 10 * clocks, 1e-3, short.dv) is None
