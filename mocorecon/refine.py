@@ -95,9 +95,9 @@ phase; the NUFFT's derivative in its sample positions is
   step) on the samples inside 90% of the grid's box. Its result replaces the steps' only if it
   predicts the held-out readouts significantly better, each with the maps fitted at it
   (:func:`_paired_z`), and lies on no bound; the held-out check against the start follows as
-  above. Measured (README, "Maps estimated jointly"): X nearer the truth at 32^3, 48^3 and 64^3
-  (the 64^3 image then meets its target) and within 0.5 deg on 6 of 7 simulator seeds at 32^3
-  (the steps alone: 2 of 7), at 12-24x the time of a plain recon.
+  above. Measured (README, "Maps estimated jointly"): X within 0.5 deg at 32^3, 48^3 and 64^3
+  (0.22 / 0.14 / 0.45; the 64^3 image then meets its target) and on 5 of 7 simulator seeds at
+  32^3 (the steps alone: 2 of 7), at 13-23x the time of a plain recon.
 """
 
 from __future__ import annotations
