@@ -183,8 +183,8 @@ class RefinementResult:
         ``held_out_readouts_reached``: how many held-out readouts a change along it within the
         bounds moves by a tenth of a voxel (at least 2, or the held-out test could not judge it).
     not_identifiable : list of dict
-        The directions left at their start: ``direction``, ``std_units`` (from 0.5 up, or ...)
-        and ``held_out_readouts_reached`` (... fewer than 2).
+        The directions left at their start, with ``std_units`` (0.5 or more) or
+        ``held_out_readouts_reached`` (fewer than 2) saying why.
     joint_maps : dict
         With ``coil_maps`` in ``refine``: the jointly estimated maps' model, their states, the
         alternations, the relative residual after each fit, the steps' and the joint result
@@ -972,10 +972,9 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             std = np.sqrt(2 * sigma2 / np.clip(evals, 1e-300, None))
             # and only those along which a change within the bounds can be judged by the held-out
             # test (it moves at least 2 held-out readouts by a tenth of a voxel): the curvature is
-            # the noise's verdict, and small motion leaves X's directions all but blind to the
-            # model's error (measured on the outside data's moderate motion, up to 6.5 deg: from X
-            # 3 deg off, X ran to its bounds, 8.7 deg off, with no held-out readout moved by a tenth
-            # of a voxel; the calibration was kept, but as "not testable" after the fact)
+            # the noise's verdict alone (measured on the outside data's moderate motion, up to 6.5
+            # deg: a direction with std 0.35 that no change within the bounds moves a held-out
+            # readout along was refined, and X ran to its bounds)
             reach = np.array([_held_out_reach(full, theta, hold, free, evecs[:, i], bounds, dv_full)
                               for i in range(len(evals))], dtype=int)
             keep = (std < identifiable_std) & (reach >= 2)
@@ -1214,14 +1213,6 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         if progress is not None:
             progress(f"refine: joint maps {'used' if use_joint else 'not used'} (held-out z = {zj:.1f})")
         lap("joint_maps_s")
-    # held-out check on the full grid: x fitted on the training readouts for each theta, on the
-    # samples inside the grid's box both before and after.
-    # Paired test over the held-out readouts: the decrease must stand out of the readout-to-
-    # readout scatter of the differences (z > held_out_z), not only be positive; noise fitted on
-    # the training readouts lowers the held-out residual by chance about as often as it raises it.
-    # Only the held-out readouts whose motion the refinement changes can tell the two apart
-    # (a clock fix changes only the readouts during and near the moves); the others add the
-    # scatter of two fits of x and nothing else, so the test is over the changed ones.
     # A refined X (or clock) on or near its bound is where the box stopped a path the model's
     # error drove, not a minimum the data found (measured on the outside data's slow drift, from
     # X 3 deg off: X ran to 5 deg on one axis, 6.1 deg from the truth, and the held-out test,
@@ -1231,10 +1222,18 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     th_path = (theta * torch.as_tensor(_SCALE)).numpy()
     reset = (["cross_calibration"] if any(n != "clock_offset_s" for n in at_bound) else []) + \
         (["clock_offset"] if "clock_offset_s" in at_bound else [])
-    if any(n != "clock_offset_s" for n in at_bound):
+    if "cross_calibration" in reset:
         theta = torch.cat([theta[:1], theta0[1:]])
-    if "clock_offset_s" in at_bound:
+    if "clock_offset" in reset:
         theta = torch.cat([theta0[:1], theta[1:]])
+    # held-out check on the full grid: x fitted on the training readouts for each theta, on the
+    # samples inside the grid's box both before and after.
+    # Paired test over the held-out readouts: the decrease must stand out of the readout-to-
+    # readout scatter of the differences (z > held_out_z), not only be positive; noise fitted on
+    # the training readouts lowers the held-out residual by chance about as often as it raises it.
+    # Only the held-out readouts whose motion the refinement changes can tell the two apart
+    # (a clock fix changes only the readouts during and near the moves); the others add the
+    # scatter of two fits of x and nothing else, so the test is over the changed ones.
     m_tr = full.in_band([theta0, theta], train, inside_f[train])
     m_ho = full.in_band([theta0, theta], hold, inside_f[hold])
     with torch.no_grad():
