@@ -34,6 +34,25 @@ def test_motion_plot_png(tmp_path):
     assert sorted(os.listdir(tmp_path / "sub")) == ["motion.png"]
 
 
+def test_motion_plot_draws_the_motion_before_a_refinement_dashed() -> None:
+    """``before``: the same readouts' motion under the initial calibration, dashed, one legend
+    entry; its shape must match."""
+    from mocorecon.io.plots import motion_plot_figure
+
+    t = np.linspace(0.0, 10.0, 80)
+    rot = np.stack([np.sin(t), np.cos(t), t], axis=1)
+    tra = 2 * rot
+    fig = motion_plot_figure(t, rot, tra, t_ref_s=0.0, before=(rot + 1.0, tra - 1.0))
+    for ax, want in zip(fig.axes, (rot + 1.0, tra - 1.0)):
+        dashed = [ln for ln in ax.get_lines() if ln.get_linestyle() == "--" and len(ln.get_xdata()) == len(t)]
+        assert len(dashed) == 3
+        np.testing.assert_allclose(np.stack([ln.get_ydata() for ln in dashed], 1), want)
+        labels = [text.get_text() for text in ax.get_legend().get_texts()]
+        assert labels.count("initial calibration (dashed)") == 1
+    with pytest.raises(InputError, match="before"):
+        motion_plot_figure(t, rot, tra, t_ref_s=0.0, before=(rot[:-1], tra))
+
+
 def test_motion_plot_torch_single_sample_and_errors(tmp_path):
     out = write_motion_plot(tmp_path / "m.png", torch.tensor([0.0]), torch.zeros(1, 3),
                             torch.zeros(1, 3), t_ref_s=0.0)

@@ -323,9 +323,12 @@ def test_refinement_finds_a_clock_the_coarse_grid_cannot_see(tmp_path: Path,
     simulate(data, matrix=(24, 24, 16), tr_s=0.02, n_coils=4, seed=1, motion="sudden", max_rotation_deg=12.0,
              max_translation_mm=8.0, fov_mm=(220.0, 220.0, 220.0))
     out = tmp_path / "o.nii.gz"
-    assert main(_recon(data, out, "--refine", "clock_offset", "--clock-offset", "12.4")) == 0  # truth: 12.5
+    png = tmp_path / "motion.png"
+    assert main(_recon(data, out, "--refine", "clock_offset", "--clock-offset", "12.4",
+                       "--motion-plot", str(png))) == 0  # truth: 12.5
     capsys.readouterr()
     ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
+    assert png.stat().st_size > 0  # accepted: the motion with the refined clock, and dashed with the initial one
     scan = ref["clock_search"]
     assert scan["full_grid_std_units"] < 0.5  # identifiable on the full grid at the scan's choice
     assert abs(scan["best_correction_s"] - 0.1) <= 0.02 + 1e-9

@@ -49,6 +49,8 @@ def write_motion_plot(
     *,
     t_ref_s: float,
     title: str | None = None,
+    before: tuple[Any, Any] | None = None,
+    before_label: str = "initial calibration",
     dpi: int = 120,
 ) -> Path:
     """Plot rotations and translations over time as a two-panel PNG (written atomically).
@@ -56,7 +58,8 @@ def write_motion_plot(
     See :func:`motion_plot_figure` for the parameters; ``path`` is the PNG (missing folders are
     created) and ``dpi`` its resolution.
     """
-    fig = motion_plot_figure(times_s, rotations_deg, translations_mm, t_ref_s=t_ref_s, title=title)
+    fig = motion_plot_figure(times_s, rotations_deg, translations_mm, t_ref_s=t_ref_s, title=title, before=before,
+                             before_label=before_label)
     return save_png(fig, path, dpi)
 
 
@@ -67,6 +70,8 @@ def motion_plot_figure(
     *,
     t_ref_s: float,
     title: str | None = None,
+    before: tuple[Any, Any] | None = None,
+    before_label: str = "initial calibration",
 ) -> Figure:
     """The two-panel figure of :func:`write_motion_plot`, in memory (nothing is written).
 
@@ -83,6 +88,10 @@ def motion_plot_figure(
         Reference time, s (same clock as ``times_s``), marked by a vertical line.
     title : str, optional
         Figure title (default "Motion relative to reference").
+    before : (rotations_deg, translations_mm), optional
+        The same motion under another calibration (for example the initial one, before a
+        calibration refinement), each (T, 3): drawn dashed in the same colours, named
+        ``before_label`` in the legend.
 
     Returns
     -------
@@ -106,6 +115,14 @@ def motion_plot_figure(
         )
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(rot)) and np.all(np.isfinite(tra))):
         raise InputError("motion plot values must be finite")
+    rot_b = tra_b = None
+    if before is not None:
+        rot_b, tra_b = (np.asarray(to_numpy(v), dtype=np.float64) for v in before)
+        if rot_b.shape != (n, 3) or tra_b.shape != (n, 3):
+            raise InputError(f"motion plot's 'before' needs two arrays of shape ({n}, 3), got "
+                             f"{rot_b.shape} and {tra_b.shape}")
+        if not (np.all(np.isfinite(rot_b)) and np.all(np.isfinite(tra_b))):
+            raise InputError("motion plot values must be finite")
     t_ref = float(t_ref_s)
     if not np.isfinite(t_ref):
         raise InputError(f"t_ref_s must be finite, got {t_ref_s}")
@@ -113,13 +130,17 @@ def motion_plot_figure(
     fig = Figure(figsize=(8.0, 5.5), layout="constrained")
     ax_r, ax_t = fig.subplots(2, 1, sharex=True)
     marker = "o" if n < 50 else None
-    for panel, values, unit, what in (
-        (ax_r, rot, "deg", "rotation"),
-        (ax_t, tra, "mm", "translation"),
+    for panel, values, values_b, unit, what in (
+        (ax_r, rot, rot_b, "deg", "rotation"),
+        (ax_t, tra, tra_b, "mm", "translation"),
     ):
         for c, (axis_name, colour) in enumerate(zip("xyz", _AXIS_COLOURS)):
             label = f"{what} {'about' if what == 'rotation' else 'along'} {axis_name}"
             panel.plot(t, values[:, c], color=colour, marker=marker, markersize=3, label=label)
+            if values_b is not None:
+                panel.plot(t, values_b[:, c], color=colour, linestyle="--", linewidth=0.9)
+        if values_b is not None:  # one neutral legend entry for the three dashed lines
+            panel.plot([], [], color="0.4", linestyle="--", linewidth=0.9, label=f"{before_label} (dashed)")
         panel.axvline(t_ref, color="k", linestyle="--", linewidth=1.0, label="reference time")
         panel.axhline(0.0, color="0.7", linewidth=0.6)
         panel.set_ylabel(f"{what.capitalize()} ({unit})")

@@ -620,6 +620,7 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
     geometry = {s: _slice_geometry(raw, None if s is None else raw.slice == s, str(cfg.kspace)) for s in slices}
     S0 = {s: slice_matrix(*geometry[s]) for s in slices}
     refinement = None
+    motion_initial = motion  # before a calibration refinement (the motion plot shows both)
     clock_used = cfg.clock_offset
     if cfg.refine and motion is not None:
         assert log_data is not None and X is not None
@@ -785,6 +786,9 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
         t0 = float(raw.time_s[order][0])
         plot = {"times_s": raw.time_s[order] - t0, "rotations_deg": rot, "translations_mm": trans,
                 "t_ref_s": motion.t_ref_s - t0, "title": f"motion (patient frame, LPS) - {Path(cfg.kspace).name}"}
+        if refinement is not None and refinement["accepted"]:  # the initial calibration's motion, dashed
+            plot["before"] = motion_parameters(motion_initial.patient[torch.from_numpy(order)])
+            plot["title"] += " - refined calibration (solid)"
     elif cfg.motion_plot is not None and write:
         msg = _no_plot_message(cfg)
         notes.append(msg)
