@@ -660,8 +660,9 @@ class _PolynomialMaps:
         self.powers = [(i, j, k) for i in range(_MAP_ORDER + 1) for j in range(_MAP_ORDER + 1)
                        for k in range(_MAP_ORDER + 1) if i + j + k <= _MAP_ORDER]
         with torch.no_grad():
-            f = pose_features(prob.motion(theta)[rows], 60.0)
-            st = torch.cdist(f, prob.state_features).argmin(1) if prob.state_features is not None \
+            motion = prob.motion(theta)[rows]
+            f = pose_features(motion, 60.0)
+            st = _nearest_states(motion, prob.state_features) if prob.state_features is not None \
                 else torch.zeros(len(rows), dtype=torch.long)
             reps = []
             for s in torch.unique(st).tolist():
