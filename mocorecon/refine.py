@@ -24,7 +24,9 @@ phase; the NUFFT's derivative in its sample positions is
   candidates as 20 ms steps throughout, in 2/3 of the time) and its three best local minima,
   plus up to 5 points of a plateau the coarse grid cannot resolve (:func:`clock_candidates`),
   judged on the full grid (each at the scan's parabolic minimum beside it, with the dominant
-  state's maps for every readout, 5 CG iterations from zero); the local (variable projection:
+  state's maps for every readout: ``x`` fitted once to the readouts that no candidate moves, then
+  each candidate's residual of the others at that ``x``, :func:`_anchored_scan`; under continuous
+  motion, 5 CG iterations from zero per candidate); the local (variable projection:
   ``x`` re-solved at every ``theta``, warm-started, 4 CG iterations per trial) refinement of
   all parameters follows: 3 steps on the coarse grid in the clock and X's rotation only (its
   minimum in X's translation is biased: measured, with it X ends 4-5x farther from the truth
@@ -139,8 +141,12 @@ _PLATEAU = 1e-4
 _SCAN_ITERATIONS = 6
 #: CG iterations of x at a trial theta of the line search (warm-started from the last x).
 _TRIAL_ITERATIONS = 4
-#: CG iterations of each of the held-out check's two fits of x (from zero).
-_HELD_OUT_ITERATIONS = 12
+#: CG iterations of each of the held-out check's two fits of x (from zero). Measured on the
+#: validation case (distance of each fit's x to the converged one, and the test's z; converged
+#: z 4.21 at 32^3, 6.40 at 64^3): 12 iterations 14% / 1.4% and z 4.31 / 6.36, 8 iterations 17% /
+#: 3.3% and z 4.25 / 6.45 (48^3: z 5.00 -> 4.83), the check 15.0 -> 11.4 s at 64^3; with the
+#: circulant preconditioner no nearer at the same count (8: 14% / 3.5%).
+_HELD_OUT_ITERATIONS = 8
 #: finufft tolerance of the model's predictions (the residual, its gradient and curvature):
 #: measured on the validation case, 1e-4 instead of 1e-6 (complex64's floor, about 3e-6 here)
 #: makes the refinement 11% faster (three paired runs: 9.2 against 10.4 s) and moves X by
@@ -561,13 +567,13 @@ _ANCHOR_MIN_FRACTION = 0.5
 
 
 def _anchored_scan(prob: _Problem, theta: Tensor, rows: Tensor, mask: Tensor, clocks: np.ndarray, lam: float,
-                   dv: Tensor) -> Callable[[float], float] | None:
+                   dv: Tensor) -> tuple[Callable[[float], float], Tensor] | None:
     """The clock scan on the full grid when the coarse grid cannot see the clock: ``x`` fitted
     once (:data:`_HELD_OUT_ITERATIONS` CG iterations from zero, samples ``mask`` (r, S) of ``rows``) to
     the readouts whose motion no clock of ``clocks`` (every clock the scan may take, scaled
     units) moves by a hundredth of a voxel, then, at each clock, the relative residual of the others
     at that fixed ``x`` (one prediction, no fit); ``dv`` (3,) mm. Returns ``scan(clock) ->
-    residual`` (clock in scaled units), or None when fewer than :data:`_ANCHOR_MIN_FRACTION` of
+    residual`` (clock in scaled units) and that ``x`` (*box), or None when fewer than :data:`_ANCHOR_MIN_FRACTION` of
     ``rows`` are unmoved: under continuous motion every readout moves with the clock (measured on
     the outside data's slow drift: all of them, so ``x`` was fitted to nothing, the scan ran to
     its bound and X followed, 5.5 deg off; README, "Data we did not shape").
@@ -591,7 +597,7 @@ def _anchored_scan(prob: _Problem, theta: Tensor, rows: Tensor, mask: Tensor, cl
         with torch.no_grad():
             return float(prob.residual(th, x, sens, m_s))
 
-    return scan
+    return scan, x
 
 
 def _clock_on_full_grid(prob: _Problem, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, lam: float,
@@ -1030,7 +1036,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 every = np.arange(-bounds[0], bounds[0] + 1e-9, step_u)  # every clock the scan may take
                 anchored = _anchored_scan(full, theta, train, inside_f[train], every, lam, dv_full)
                 scan_grid = "coarse" if anchored is None else "full, anchored"
-                scan = scan if anchored is None else anchored
+                scan = scan if anchored is None else anchored[0]
             v2 = np.array([scan(c) for c in c2])
             found: dict[float, float] = {float(c2[i]): float(v2[i]) for i in range(len(v2))}
             for i in _lowest_minima(v2, 3):
@@ -1040,7 +1046,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             cs = np.array(sorted(found))
             v = np.array([found[float(c)] for c in cs])
             minima = clock_candidates(v)
-            # each judged after 5 CG iterations from zero (measured: the same ranking as after 12;
+            # (a fit per candidate: 5 CG iterations from zero; measured, the same ranking as after 12;
             # the candidates differ by several times what more iterations change)
             best: tuple[float, float, Tensor | None] = (math.inf, 0.0, None)
             # judged with one set of maps (1/n_states of the FFTs). Measured: the same choice at
@@ -1053,14 +1059,22 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             at_theta = [torch.cat([theta.new_tensor([c]), theta[1:]]) for c in at]
             m_j = full.in_band(at_theta, train, inside_f[train])  # inside the box at every candidate
             judge = full.one_state(theta, train, m_j)
+            # anchored: x fitted once to the readouts no candidate moves, then each candidate's
+            # residual of the others at that x (measured: the same choice as a fit per candidate at
+            # 32^3 (4 seeds), 48^3 and 64^3; the clock search 17.7 -> 12.4 s at 64^3, 6 candidates);
+            # under continuous motion (too few readouts unmoved) a fit per candidate
+            anchored_j = _anchored_scan(judge, theta, train, m_j, np.array(at), lam, dv_full)
             for c, th in zip(at, at_theta):
-                x_f, val = judge.fit(th, train, m_j, None, lam, 5)
+                x_f, val = (anchored_j[1], anchored_j[0](c)) if anchored_j is not None else \
+                    judge.fit(th, train, m_j, None, lam, 5)
                 if val < best[0]:
                     best = (val, c, x_f)
+            clock_search_judge = "anchored" if anchored_j is not None else "fit per candidate"
             x_full_start = best[2]
             theta = theta.clone()
             theta[0] = best[1]
             clock_search = {"best_correction_s": best[1] * _SCALE[0], "scan_grid": scan_grid,
+                            "candidates_judged": clock_search_judge,
                             "candidates_s": [c * _SCALE[0] for c in at],
                             "step_s": clock_search_step_s,
                             "scan_corrections_s": [float(c) * _SCALE[0] for c in cs],

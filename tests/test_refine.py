@@ -745,6 +745,33 @@ def test_anchored_scan_needs_readouts_no_clock_moves() -> None:
     mask = torch.ones(R, S, dtype=torch.bool)
     clocks = np.linspace(-5.0, 5.0, 11)  # +-50 ms
     short = _two_state_problem(torch.Generator().manual_seed(1), 0.45, 0.5, data=True)
-    scan = _anchored_scan(short, zero, rows, mask, clocks, 1e-3, short.dv)
-    assert scan is not None and math.isfinite(scan(0.0))
+    anchored = _anchored_scan(short, zero, rows, mask, clocks, 1e-3, short.dv)
+    assert anchored is not None and math.isfinite(anchored[0](0.0))
+    assert anchored[1].shape == short.im_size
     assert _anchored_scan(short, zero, rows, mask, 10 * clocks, 1e-3, short.dv) is None
+
+
+def test_anchored_judge_picks_the_clock_the_data_were_made_with() -> None:
+    """The clock candidates are judged anchored: ``x`` fitted once to the readouts no candidate
+    moves, then each candidate's residual of the others at that ``x``. On data made by the model
+    itself at a clock 30 ms from the start (one move over 5% of the scan), the residual is lowest
+    at that clock, well below that of the candidates 50 ms before it, 20 ms after it and the start."""
+    from mocorecon.refine import _anchored_scan
+
+    R, S = _SMALL_R, _SMALL_N[0]
+    gen = torch.Generator().manual_seed(3)
+    prob = _two_state_problem(gen, 0.45, 0.5, data=False)
+    rows, zero = torch.arange(R), torch.zeros(7, dtype=torch.float64)
+    mask = torch.ones(R, S, dtype=torch.bool)
+    true = zero.clone()
+    true[0] = 3.0  # 30 ms
+    x_true = torch.randn(*_SMALL_N, dtype=torch.complex128, generator=gen)
+    om, phi = prob.positions(true, rows, mask)
+    prob.y = prob.predict(x_true, om, phi, prob.states(true, rows, mask)).reshape(-1, R, S)
+    candidates = np.array([-2.0, 0.0, 3.0, 5.0])
+    anchored = _anchored_scan(prob, zero, rows, mask, candidates, 1e-9, prob.dv)
+    assert anchored is not None
+    scan, x = anchored
+    values = [scan(float(c)) for c in candidates]
+    assert int(np.argmin(values)) == 2 and values[2] < 0.5 * min(values[:2] + values[3:])
+    assert x.shape == prob.im_size
