@@ -127,3 +127,21 @@ def test_encoding_toeplitz_normal_dense_truth_with_states() -> None:
     for backend in CPU_BACKENDS:
         E = EncodingOperator(maps, omega, phi, state=state, backend=backend, dtype=torch.complex128)
         assert rel_err(E.normal(x), ref.reshape(im_size)) < DENSE_TOL[backend]
+
+
+@pytest.mark.skipif("finufft" not in CPU_BACKENDS, reason="finufft not installed")
+def test_state_kernels_side_by_side_are_each_states_own_kernel() -> None:
+    """With several motion states, finufft's kernels are computed one state per thread: each is
+    bit for bit the kernel of that state's samples alone (and its weights), in state order."""
+    rng = np.random.default_rng(8)
+    K, S, N = 3000, 3, (10, 8, 6)
+    omega = torch.from_numpy(rng.uniform(-np.pi, np.pi, (3, K)))
+    state = torch.from_numpy(rng.integers(0, S, K))
+    w = torch.from_numpy(rng.uniform(0.2, 2.0, K))
+    maps = torch.ones(S, 1, *N, dtype=torch.complex64)
+    op = EncodingOperator(maps, omega, state=state, backend="finufft", weights=w)
+    kernels = op.toeplitz_normal().kernels
+    for s in range(S):
+        sel = state == s
+        own = toeplitz_kernel(omega[:, sel], N, w[sel].float(), backend="finufft", dtype=torch.complex64)
+        assert torch.equal(kernels[s], own)

@@ -10,6 +10,8 @@
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import torch
 from torch import Tensor
 
@@ -95,12 +97,24 @@ class EncodingOperator(LinearOperator):
     def toeplitz_normal(self) -> ToeplitzNormal:
         """The Toeplitz normal operator (kernels computed on first use, then cached)."""
         if self._toeplitz is None:
-            kernels, start = [], 0
-            for c in self.counts:
-                w = None if self._weights_sorted is None else self._weights_sorted[start : start + c]
-                kernels.append(toeplitz_kernel(self._omega_sorted[:, start : start + c], self.im_size, w,
-                                               backend=self.backend, dtype=self.dtype))
-                start += c
+            starts = [sum(self.counts[:s]) for s in range(len(self.counts))]
+
+            def kernel(s: int) -> Tensor:
+                a, b = starts[s], starts[s] + self.counts[s]
+                w = None if self._weights_sorted is None else self._weights_sorted[a:b]
+                return toeplitz_kernel(self._omega_sorted[:, a:b], self.im_size, w, backend=self.backend,
+                                       dtype=self.dtype)
+
+            workers = min(len(self.counts), torch.get_num_threads())
+            if self.backend == "finufft" and workers > 1:
+                # one state's kernel per thread: finufft spreads a single transform on one thread
+                # (deterministic, operators/nufft.py), so the states run side by side instead
+                # (measured on 2 cores, 4 states of 115k samples on the 2x grid of 72x64x64: 0.99 -> 0.63 s,
+                # the same bytes)
+                with ThreadPoolExecutor(max_workers=workers) as pool:
+                    kernels = list(pool.map(kernel, range(len(self.counts))))
+            else:
+                kernels = [kernel(s) for s in range(len(self.counts))]
             self._toeplitz = ToeplitzNormal(torch.stack(kernels), self.maps, coil_chunk=self.coil_chunk)
         return self._toeplitz
 
