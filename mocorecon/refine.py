@@ -141,12 +141,12 @@ _PLATEAU = 1e-4
 _SCAN_ITERATIONS = 6
 #: CG iterations of x at a trial theta of the line search (warm-started from the last x).
 _TRIAL_ITERATIONS = 4
-#: CG iterations of each of the held-out check's two fits of x (from zero). Measured on the
-#: validation case (distance of each fit's x to the converged one, and the test's z; converged
-#: z 4.21 at 32^3, 6.40 at 64^3): 12 iterations 14% / 1.4% and z 4.31 / 6.36, 8 iterations 17% /
-#: 3.3% and z 4.25 / 6.45 (48^3: z 5.00 -> 4.83), the check 15.0 -> 11.4 s at 64^3; with the
-#: circulant preconditioner no nearer at the same count (8: 14% / 3.5%).
-_HELD_OUT_ITERATIONS = 8
+#: CG iterations of each of the held-out check's two fits of x (from zero). Fewer cost the test
+#: power on undersampled data: measured on the R=2 validation case (session 19, the same
+#: theta), z 3.56 at 12, 3.27 at 10, 3.05 at 8 and 2.80 at 8 preconditioned (earlier sessions:
+#: 3.4 -> 2.8 and 3.57 -> 3.13 at 8); on the fully sampled case at 32^3 / 64^3, 4.31 / 6.36 at 12,
+#: 4.25 / 6.45 at 8 (converged: 4.21 / 6.40).
+_HELD_OUT_ITERATIONS = 12
 #: finufft tolerance of the model's predictions (the residual, its gradient and curvature):
 #: measured on the validation case, 1e-4 instead of 1e-6 (complex64's floor, about 3e-6 here)
 #: makes the refinement 11% faster (three paired runs: 9.2 against 10.4 s) and moves X by
