@@ -568,7 +568,8 @@ _ANCHOR_MIN_FRACTION = 0.5
 
 def _anchored_scan(prob: _Problem, theta: Tensor, rows: Tensor, mask: Tensor, clocks: np.ndarray, lam: float,
                    dv: Tensor) -> tuple[Callable[[float], float], Tensor] | None:
-    """The clock scan on the full grid when the coarse grid cannot see the clock: ``x`` fitted
+    """The clock scan on the full grid when the coarse grid cannot see the clock, and the judge
+    of the clock candidates (``clocks`` then the candidates): ``x`` fitted
     once (:data:`_HELD_OUT_ITERATIONS` CG iterations from zero, samples ``mask`` (r, S) of ``rows``) to
     the readouts whose motion no clock of ``clocks`` (every clock the scan may take, scaled
     units) moves by a hundredth of a voxel, then, at each clock, the relative residual of the others
