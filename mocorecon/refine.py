@@ -147,6 +147,12 @@ _TRIAL_ITERATIONS = 4
 #: 3.4 -> 2.8 and 3.57 -> 3.13 at 8); on the fully sampled case at 32^3 / 64^3, 4.31 / 6.36 at 12,
 #: 4.25 / 6.45 at 8 (converged: 4.21 / 6.40).
 _HELD_OUT_ITERATIONS = 12
+#: The held-out fits by preconditioned CG (:func:`_preconditioner`): nearer the converged fits
+#: where CG converges slowly. Measured (distance of each fit's x to its converged one, 60
+#: preconditioned iterations; the test's z): R=2 case 26% / 19% -> 23% / 17%, z 3.56 -> 3.95
+#: (converged 4.73; 16 plain iterations 4.00, 24: 4.49); 32^3 14% / 10% -> 11% / 7%, z 4.32 ->
+#: 4.30 (4.21); 64^3 1.4% / 1.2% -> 1.8% / 1.9%, z 6.36 -> 6.41 (6.40); the check 2-7% longer.
+_HELD_OUT_PRECONDITION = True
 #: finufft tolerance of the model's predictions (the residual, its gradient and curvature):
 #: measured on the validation case, 1e-4 instead of 1e-6 (complex64's floor, about 3e-6 here)
 #: makes the refinement 11% faster (three paired runs: 9.2 against 10.4 s) and moves X by
@@ -834,16 +840,19 @@ def _paired_z(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Tens
               tested: np.ndarray | None = None) -> tuple[float, float, float, int]:
     """The held-out test of theta_b against theta_a, each with its own problem (the same one, or
     each with its own maps): x fitted on the training samples ``m_tr`` of ``train`` from zero
-    (:data:`_HELD_OUT_ITERATIONS` CG iterations) for each, the residual of each held-out readout
-    (samples ``m_ho`` of ``hold``), and the paired statistic over the readouts ``tested`` (bool
-    over ``hold``; default: every one with samples): the mean of the log of the residual ratios
+    (:data:`_HELD_OUT_ITERATIONS` CG iterations, preconditioned: :data:`_HELD_OUT_PRECONDITION`)
+    for each, the residual of each held-out readout (samples ``m_ho`` of ``hold``), and the
+    paired statistic over the readouts ``tested`` (bool over ``hold``; default: every one with
+    samples): the mean of the log of the residual ratios
     over its standard error. Per readout, the log of the ratio is scale-free, so the few readouts
     at the k-space centre (most of the energy) do not set the scatter alone. Returns (relative
     held-out residual at a, at b, z, readouts tested)."""
     with torch.no_grad():
-        xa = prob_a.solve_x(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
+        xa = prob_a.fit(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, residual=False,
+                        precondition=_HELD_OUT_PRECONDITION)[0]
         ra = prob_a.residual_per_readout(theta_a, xa, hold, m_ho)
-        xb = prob_b.solve_x(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS)
+        xb = prob_b.fit(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, residual=False,
+                        precondition=_HELD_OUT_PRECONDITION)[0]
         rb = prob_b.residual_per_readout(theta_b, xb, hold, m_ho)
     norm = prob_a.data_energy(hold, m_ho)
     keep = m_ho.any(1).numpy() if tested is None else tested
