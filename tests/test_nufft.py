@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -261,3 +262,19 @@ def test_zero_samples(backend: str) -> None:
     out = op.adjoint(torch.zeros(3, 0, dtype=torch.complex128))
     assert out.shape == (3, *im_size)
     assert torch.count_nonzero(out) == 0
+
+
+@pytest.mark.skipif("finufft" not in available_backends("cpu"), reason="finufft not installed")
+def test_finufft_batched_adjoint_is_deterministic_and_equals_single_transforms() -> None:
+    """A batch of type-1 transforms large enough for threads: two runs give the same bytes,
+    each transform the same bytes as on its own (finufft 2.6 spreads a batch with all threads,
+    which is not deterministic; mocorecon runs single-threaded plans side by side instead)."""
+    g = torch.Generator().manual_seed(4)
+    omega = (torch.rand(3, 40000, generator=g, dtype=torch.float64) * 2 - 1) * math.pi
+    y = torch.randn(5, 40000, dtype=torch.complex64, generator=g)
+    N = (32, 32, 24)  # 40000 x 24576 points and modes: above the single-thread threshold
+    a = NUFFT(N, omega, backend="finufft", eps=1e-4).adjoint(y)
+    b = NUFFT(N, omega, backend="finufft", eps=1e-4).adjoint(y)
+    assert torch.equal(a, b)
+    for i in (0, 3, 4):
+        assert torch.equal(a[i], NUFFT(N, omega, backend="finufft", eps=1e-4).adjoint(y[i:i + 1])[0])

@@ -19,6 +19,7 @@ import importlib.util
 import math
 import re
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -124,8 +125,10 @@ class _Plans:
         """Extra ``Plan`` options for one plan (subclasses may refine them)."""
         return dict(self.opts)
 
-    def plan(self, nufft_type: int, n_trans: int) -> Any:
-        key = (nufft_type, n_trans)
+    def plan(self, nufft_type: int, n_trans: int, slot: int = 0) -> Any:
+        """The plan for ``n_trans`` transforms of ``nufft_type`` (``slot``: one of several such
+        plans, for transforms run side by side)."""
+        key = (nufft_type, n_trans, slot)
         if key not in self._plans:
             while True:
                 try:
@@ -172,12 +175,15 @@ class _FinufftPlans(_Plans):
         subgrids in the order they finish, so the last bits of the output change from run to
         run. A batch of transforms is spread one transform per thread (``spread_thread=2``),
         a single transform on one thread. Interpolation (type 2) is deterministic anyway.
-        Measured: about 5% of a 40^3 motion-corrected recon (README, "Determinism")."""
+        Measured: about 5% of a 40^3 motion-corrected recon (README, "Determinism"). finufft 2.6
+        ignores ``spread_thread`` and spreads a batch with all threads (measured: two runs of a
+        4-transform batch 9e-4 apart): there every plan of type 1 is single-threaded and
+        :meth:`type1` splits a batch over side-by-side plans instead."""
         opts = dict(self.opts)
         if nufft_type == 1:
-            if n_trans == 1:
-                opts["nthreads"] = 1
-            elif _FINUFFT_SPREAD_THREAD:
+            if n_trans == 1 or not _FINUFFT_SPREAD_THREAD:
+                opts["nthreads"] = 1  # (finufft >= 2.6: each batch's plans run side by side, :meth:`type1`)
+            else:
                 opts["spread_thread"] = 2
         return opts
 
@@ -190,8 +196,20 @@ class _FinufftPlans(_Plans):
     def type1(self, y: Tensor) -> Tensor:
         """(B, K) -> (B, *im_size), on the CPU through numpy."""
         yn = np.ascontiguousarray(y.detach().cpu().numpy(), dtype=self.np_complex)
-        out = self.plan(1, y.shape[0]).execute(yn)
-        return torch.from_numpy(out.reshape(y.shape[0], *self.im_size)).to(y.device)
+        B = y.shape[0]
+        workers = 1 if (_FINUFFT_SPREAD_THREAD or self.opts.get("nthreads") == 1) else min(B, torch.get_num_threads())
+        if workers <= 1:
+            out = self.plan(1, B).execute(yn)
+        else:  # deterministic: each group of transforms spread by one thread, the groups side by side
+            groups = np.array_split(np.arange(B), workers)
+
+            def run(k: int) -> np.ndarray:
+                g = groups[k]
+                return self.plan(1, len(g), slot=k).execute(np.ascontiguousarray(yn[g[0]:g[-1] + 1]))
+
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                out = np.concatenate([o.reshape(-1, *self.im_size) for o in pool.map(run, range(workers))])
+        return torch.from_numpy(out.reshape(B, *self.im_size)).to(y.device)
 
 
 class _PlanForward(torch.autograd.Function):
