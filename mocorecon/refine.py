@@ -396,10 +396,11 @@ class _Problem:
                                     dtype=self.dtype, eps=_PREDICT_EPS)
 
     def solve_x(self, theta: Tensor, rows: Tensor, mask: Tensor, x0: Tensor | None, lam_rel: float,
-                iterations: int) -> Tensor:
+                iterations: int, precondition: bool = False) -> Tensor:
         """x (*box) fitted to the samples ``mask`` of ``rows`` at theta: ``iterations`` CG steps on
-        ``(E^H E + lam) x = E^H y`` from ``x0`` (zero if None), ``lam = lam_rel`` per sample."""
-        return self.fit(theta, rows, mask, x0, lam_rel, iterations, residual=False)[0]
+        ``(E^H E + lam) x = E^H y`` from ``x0`` (zero if None), ``lam = lam_rel`` per sample
+        (``precondition``: as in :meth:`fit`)."""
+        return self.fit(theta, rows, mask, x0, lam_rel, iterations, residual=False, precondition=precondition)[0]
 
     def fit(self, theta: Tensor, rows: Tensor, mask: Tensor, x0: Tensor | None, lam_rel: float,
             iterations: int, residual: bool = True, precondition: bool = False) -> tuple[Tensor, float]:
@@ -580,10 +581,11 @@ def _anchored_scan(prob: _Problem, theta: Tensor, rows: Tensor, mask: Tensor, cl
     the readouts whose motion no clock of ``clocks`` (every clock the scan may take, scaled
     units) moves by a hundredth of a voxel, then, at each clock, the relative residual of the others
     at that fixed ``x`` (one prediction, no fit); ``dv`` (3,) mm. Returns ``scan(clock) ->
-    residual`` (clock in scaled units) and that ``x`` (*box), or None when fewer than :data:`_ANCHOR_MIN_FRACTION` of
-    ``rows`` are unmoved: under continuous motion every readout moves with the clock (measured on
-    the outside data's slow drift: all of them, so ``x`` was fitted to nothing, the scan ran to
-    its bound and X followed, 5.5 deg off; README, "Data we did not shape").
+    residual`` (clock in scaled units) and that ``x`` (*box), or None when fewer than
+    :data:`_ANCHOR_MIN_FRACTION` of ``rows`` are unmoved: under continuous motion every readout
+    moves with the clock (measured on the outside data's slow drift: all of them, so ``x`` was
+    fitted to nothing, the scan ran to its bound and X followed, 5.5 deg off; README, "Data we
+    did not shape").
 
     Variable projection (re-fitting ``x`` at every clock, as on the coarse grid) would cost a
     full-grid fit per clock. Held out of the fit, the clock-sensitive readouts cannot bias it
@@ -848,11 +850,9 @@ def _paired_z(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Tens
     at the k-space centre (most of the energy) do not set the scatter alone. Returns (relative
     held-out residual at a, at b, z, readouts tested)."""
     with torch.no_grad():
-        xa = prob_a.fit(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, residual=False,
-                        precondition=_HELD_OUT_PRECONDITION)[0]
+        xa = prob_a.solve_x(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, _HELD_OUT_PRECONDITION)
         ra = prob_a.residual_per_readout(theta_a, xa, hold, m_ho)
-        xb = prob_b.fit(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, residual=False,
-                        precondition=_HELD_OUT_PRECONDITION)[0]
+        xb = prob_b.solve_x(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, _HELD_OUT_PRECONDITION)
         rb = prob_b.residual_per_readout(theta_b, xb, hold, m_ho)
     norm = prob_a.data_energy(hold, m_ho)
     keep = m_ho.any(1).numpy() if tested is None else tested

@@ -10,13 +10,11 @@
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
-
 import torch
 from torch import Tensor
 
 from .base import LinearOperator
-from .nufft import NUFFT
+from .nufft import NUFFT, side_by_side
 from .sensitivity import PhaseOp
 from .toeplitz import ToeplitzNormal, toeplitz_kernel
 
@@ -105,14 +103,12 @@ class EncodingOperator(LinearOperator):
                 return toeplitz_kernel(self._omega_sorted[:, a:b], self.im_size, w, backend=self.backend,
                                        dtype=self.dtype)
 
-            workers = min(len(self.counts), torch.get_num_threads())
-            if self.backend == "finufft" and workers > 1:
+            if self.backend == "finufft":
                 # one state's kernel per thread: finufft spreads a single transform on one thread
                 # (deterministic, operators/nufft.py), so the states run side by side instead
                 # (measured on 2 cores, 4 states of 115k samples on the 2x grid of 72x64x64: 0.99 -> 0.63 s,
                 # the same bytes)
-                with ThreadPoolExecutor(max_workers=workers) as pool:
-                    kernels = list(pool.map(kernel, range(len(self.counts))))
+                kernels = side_by_side(kernel, len(self.counts))
             else:
                 kernels = [kernel(s) for s in range(len(self.counts))]
             self._toeplitz = ToeplitzNormal(torch.stack(kernels), self.maps, coil_chunk=self.coil_chunk)

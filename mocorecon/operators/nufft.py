@@ -18,7 +18,7 @@ import importlib.metadata
 import importlib.util
 import math
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -29,7 +29,8 @@ from torch import Tensor
 from ..errors import ConfigError, InputError
 from .base import LinearOperator
 
-__all__ = ["NUFFT", "available_backends", "fast_options", "nufft_forward", "resolve_backend", "BACKENDS"]
+__all__ = ["NUFFT", "available_backends", "fast_options", "nufft_forward", "resolve_backend", "side_by_side",
+           "BACKENDS"]
 
 from ..options import BACKENDS
 
@@ -98,6 +99,18 @@ def fast_options(dtype: torch.dtype) -> dict[str, Any]:
 
 def _real_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.complex128 else torch.float32
+
+
+def side_by_side(fn: Callable[[int], Any], count: int) -> list[Any]:
+    """``[fn(0), ..., fn(count - 1)]``, run on up to ``torch.get_num_threads()`` threads at once
+    (in order; one call at a time with one thread or one call). For finufft's single-threaded
+    type-1 transforms (deterministic spreading): the parallelism comes from running several
+    side by side (finufft releases the GIL)."""
+    workers = min(count, torch.get_num_threads())
+    if workers <= 1:
+        return [fn(k) for k in range(count)]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(fn, range(count)))
 
 
 class _Plans:
@@ -197,18 +210,12 @@ class _FinufftPlans(_Plans):
         """(B, K) -> (B, *im_size), on the CPU through numpy."""
         yn = np.ascontiguousarray(y.detach().cpu().numpy(), dtype=self.np_complex)
         B = y.shape[0]
-        workers = 1 if (_FINUFFT_SPREAD_THREAD or self.opts.get("nthreads") == 1) else min(B, torch.get_num_threads())
-        if workers <= 1:
+        if _FINUFFT_SPREAD_THREAD or self.opts.get("nthreads") == 1:
             out = self.plan(1, B).execute(yn)
         else:  # deterministic: each group of transforms spread by one thread, the groups side by side
-            groups = np.array_split(np.arange(B), workers)
-
-            def run(k: int) -> np.ndarray:
-                g = groups[k]
-                return self.plan(1, len(g), slot=k).execute(np.ascontiguousarray(yn[g[0]:g[-1] + 1]))
-
-            with ThreadPoolExecutor(max_workers=workers) as pool:
-                out = np.concatenate([o.reshape(-1, *self.im_size) for o in pool.map(run, range(workers))])
+            parts = np.array_split(yn, min(B, torch.get_num_threads()))
+            out = np.concatenate([o.reshape(-1, *self.im_size) for o in side_by_side(
+                lambda k: self.plan(1, len(parts[k]), slot=k).execute(np.ascontiguousarray(parts[k])), len(parts))])
         return torch.from_numpy(out.reshape(B, *self.im_size)).to(y.device)
 
 
