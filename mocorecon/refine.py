@@ -141,12 +141,18 @@ _PLATEAU = 1e-4
 _SCAN_ITERATIONS = 6
 #: CG iterations of x at a trial theta of the line search (warm-started from the last x).
 _TRIAL_ITERATIONS = 4
-#: CG iterations of each of the held-out check's two fits of x (from zero). Fewer cost the test
-#: power on undersampled data: measured on the R=2 validation case (session 19, the same
-#: theta), z 3.56 at 12, 3.27 at 10, 3.05 at 8 and 2.80 at 8 preconditioned (earlier sessions:
-#: 3.4 -> 2.8 and 3.57 -> 3.13 at 8); on the fully sampled case at 32^3 / 64^3, 4.31 / 6.36 at 12,
-#: 4.25 / 6.45 at 8 (converged: 4.21 / 6.40).
-_HELD_OUT_ITERATIONS = 12
+#: CG iterations of the anchored clock judge's fit of x (from zero, :func:`_anchored_scan`).
+_ANCHOR_ITERATIONS = 12
+#: The held-out check's two fits of x (from zero) stop when CG's relative residual
+#: ``||b - A x|| / ||b||`` is below this, or after :data:`_HELD_OUT_ITERATIONS`: each fit
+#: converged as far as the other, whatever the sampling. A fixed count either cost the test power
+#: on undersampled data or time on fully sampled data. Measured on the validation cases' final
+#: tests (session 20, the same theta; z, and the two fits' iterations): the R=2 case 3.95 at 12
+#: iterations, 2.80 at 8 (the held-out residual after refinement 0.128 and 0.280: the fit far
+#: from converged), 4.19 at this tolerance (15 / 15); 32^3 4.30 at 12, 4.32 here (10 / 8); 48^3
+#: 4.96 at 12, 4.87 here (8 / 7); 64^3 about 6 / 6 iterations (the residual 0.0057 / 0.0061 after 6).
+_HELD_OUT_TOLERANCE = 0.006
+_HELD_OUT_ITERATIONS = 24
 #: The held-out fits by preconditioned CG (:func:`_preconditioner`): nearer the converged fits
 #: where CG converges slowly. Measured (distance of each fit's x to its converged one, 60
 #: preconditioned iterations; the test's z): R=2 case 26% / 19% -> 23% / 17%, z 3.56 -> 3.95
@@ -396,14 +402,16 @@ class _Problem:
                                     dtype=self.dtype, eps=_PREDICT_EPS)
 
     def solve_x(self, theta: Tensor, rows: Tensor, mask: Tensor, x0: Tensor | None, lam_rel: float,
-                iterations: int, precondition: bool = False) -> Tensor:
+                iterations: int, precondition: bool = False, tolerance: float = 1e-6) -> Tensor:
         """x (*box) fitted to the samples ``mask`` of ``rows`` at theta: ``iterations`` CG steps on
-        ``(E^H E + lam) x = E^H y`` from ``x0`` (zero if None), ``lam = lam_rel`` per sample
-        (``precondition``: as in :meth:`fit`)."""
-        return self.fit(theta, rows, mask, x0, lam_rel, iterations, residual=False, precondition=precondition)[0]
+        ``(E^H E + lam) x = E^H y`` from ``x0`` (zero if None), ``lam = lam_rel`` per sample, or
+        fewer once CG's relative residual is below ``tolerance`` (``precondition``: as in :meth:`fit`)."""
+        return self.fit(theta, rows, mask, x0, lam_rel, iterations, residual=False, precondition=precondition,
+                        tolerance=tolerance)[0]
 
     def fit(self, theta: Tensor, rows: Tensor, mask: Tensor, x0: Tensor | None, lam_rel: float,
-            iterations: int, residual: bool = True, precondition: bool = False) -> tuple[Tensor, float]:
+            iterations: int, residual: bool = True, precondition: bool = False,
+            tolerance: float = 1e-6) -> tuple[Tensor, float]:
         """:meth:`solve_x` and the relative residual :meth:`residual` of its x (NaN without
         ``residual``), from the same operator: its positions, states and NUFFT plans serve both.
         ``precondition``: CG with the circulant preconditioner of the operator's Toeplitz kernels
@@ -413,7 +421,7 @@ class _Problem:
             y = self.y[:, rows][:, mask]
             rhs = op.adjoint(y)
             lam = lam_rel * int(mask.sum())
-            x = cg(lambda v: op.normal(v) + lam * v, rhs, x0=x0, max_iterations=iterations, tolerance=1e-6,
+            x = cg(lambda v: op.normal(v) + lam * v, rhs, x0=x0, max_iterations=iterations, tolerance=tolerance,
                    preconditioner=_preconditioner(op, lam) if precondition else None).x
             if not residual:
                 return x, math.nan
@@ -577,7 +585,7 @@ def _anchored_scan(prob: _Problem, theta: Tensor, rows: Tensor, mask: Tensor, cl
                    dv: Tensor) -> tuple[Callable[[float], float], Tensor] | None:
     """The clock scan on the full grid when the coarse grid cannot see the clock, and the judge
     of the clock candidates (``clocks`` then the candidates): ``x`` fitted
-    once (:data:`_HELD_OUT_ITERATIONS` CG iterations from zero, samples ``mask`` (r, S) of ``rows``) to
+    once (:data:`_ANCHOR_ITERATIONS` CG iterations from zero, samples ``mask`` (r, S) of ``rows``) to
     the readouts whose motion no clock of ``clocks`` (every clock the scan may take, scaled
     units) moves by a hundredth of a voxel, then, at each clock, the relative residual of the others
     at that fixed ``x`` (one prediction, no fit); ``dv`` (3,) mm. Returns ``scan(clock) ->
@@ -596,7 +604,7 @@ def _anchored_scan(prob: _Problem, theta: Tensor, rows: Tensor, mask: Tensor, cl
         return None
     thetas = [torch.cat([theta.new_tensor([float(c)]), theta[1:]]) for c in clocks]
     m_fit = prob.in_band([theta], rows, mask & ~moved[:, None])
-    x = prob.solve_x(theta, rows, m_fit, None, lam, _HELD_OUT_ITERATIONS)
+    x = prob.solve_x(theta, rows, m_fit, None, lam, _ANCHOR_ITERATIONS)
     sens = rows[moved]
     m_s = prob.in_band(thetas, sens, mask[moved])
 
@@ -842,17 +850,19 @@ def _paired_z(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Tens
               tested: np.ndarray | None = None) -> tuple[float, float, float, int]:
     """The held-out test of theta_b against theta_a, each with its own problem (the same one, or
     each with its own maps): x fitted on the training samples ``m_tr`` of ``train`` from zero
-    (:data:`_HELD_OUT_ITERATIONS` CG iterations, preconditioned: :data:`_HELD_OUT_PRECONDITION`)
-    for each, the residual of each held-out readout (samples ``m_ho`` of ``hold``), and the
-    paired statistic over the readouts ``tested`` (bool over ``hold``; default: every one with
-    samples): the mean of the log of the residual ratios
+    (CG to :data:`_HELD_OUT_TOLERANCE`, at most :data:`_HELD_OUT_ITERATIONS` iterations,
+    preconditioned: :data:`_HELD_OUT_PRECONDITION`) for each, the residual of each held-out
+    readout (samples ``m_ho`` of ``hold``), and the paired statistic over the readouts ``tested``
+    (bool over ``hold``; default: every one with samples): the mean of the log of the residual ratios
     over its standard error. Per readout, the log of the ratio is scale-free, so the few readouts
     at the k-space centre (most of the energy) do not set the scatter alone. Returns (relative
     held-out residual at a, at b, z, readouts tested)."""
     with torch.no_grad():
-        xa = prob_a.solve_x(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, _HELD_OUT_PRECONDITION)
+        xa = prob_a.solve_x(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, _HELD_OUT_PRECONDITION,
+                            _HELD_OUT_TOLERANCE)
         ra = prob_a.residual_per_readout(theta_a, xa, hold, m_ho)
-        xb = prob_b.solve_x(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, _HELD_OUT_PRECONDITION)
+        xb = prob_b.solve_x(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, _HELD_OUT_PRECONDITION,
+                            _HELD_OUT_TOLERANCE)
         rb = prob_b.residual_per_readout(theta_b, xb, hold, m_ho)
     norm = prob_a.data_energy(hold, m_ho)
     keep = m_ho.any(1).numpy() if tested is None else tested

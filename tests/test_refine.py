@@ -647,6 +647,42 @@ def test_preconditioned_fit_converges_to_the_same_solution() -> None:
         assert r == pytest.approx(float(np.linalg.norm(E @ exact - yv) ** 2 / np.linalg.norm(yv) ** 2), rel=1e-3)
 
 
+def test_held_out_fits_stop_at_the_tolerance(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The held-out test's two fits run CG until its relative residual is below
+    ``_HELD_OUT_TOLERANCE`` (each converged as far as the other, whatever the sampling), not for
+    a fixed count: both end below it before the cap, and with a tolerance no fit reaches they
+    run to the cap."""
+    import mocorecon.refine as MR
+
+    runs: list[tuple[int, float]] = []
+    real_cg = MR.cg
+
+    def recording_cg(*args: Any, **kwargs: Any) -> Any:
+        out = real_cg(*args, **kwargs)
+        runs.append((out.iterations, float(out.residuals[-1])))
+        return out
+
+    monkeypatch.setattr(MR, "cg", recording_cg)
+    gen = torch.Generator().manual_seed(23)
+    prob = _two_state_problem(gen, 0.4, 0.5, data=True)
+    prob.maps = torch.full_like(prob.maps, 1 / math.sqrt(2)) * torch.exp(
+        1j * torch.linspace(0, 1, prob.maps.shape[-1], dtype=torch.float64))  # smooth, unit norm
+    R, S = _SMALL_R, _SMALL_N[0]
+    theta0 = torch.zeros(7, dtype=torch.float64)
+    theta = torch.tensor([0.0, 0.5, -0.3, 0.2, 0.4, 0.0, -0.3], dtype=torch.float64)
+    rows = torch.arange(R)
+    hold, train = rows[rows % 10 == 5], rows[rows % 10 != 5]
+    mask = torch.rand(R, S, generator=gen) > 0.05
+    MR._paired_z(prob, theta0, prob, theta, train, mask[train], hold, mask[hold], 0.1)
+    assert len(runs) == 2
+    for its, rel in runs:
+        assert rel <= MR._HELD_OUT_TOLERANCE and 1 < its < MR._HELD_OUT_ITERATIONS, (its, rel)
+    runs.clear()
+    monkeypatch.setattr(MR, "_HELD_OUT_TOLERANCE", 1e-12)
+    MR._paired_z(prob, theta0, prob, theta, train, mask[train], hold, mask[hold], 0.1)
+    assert [its for its, _ in runs] == [MR._HELD_OUT_ITERATIONS] * 2
+
+
 def test_scan_vertex_is_the_parabolas_minimum_between_the_neighbours() -> None:
     from mocorecon.refine import scan_vertex
 
