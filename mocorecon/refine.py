@@ -1048,21 +1048,33 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 th[0] = float(c)
                 return p.fit(th, train, m, xs, lam, _SCAN_ITERATIONS)[1]  # each from the same start
 
-            # every other step first, then the steps beside its three best local minima
             step_u = clock_search_step_s / _SCALE[0]
-            c2 = np.arange(-bounds[0], bounds[0] + 1e-9, 2 * step_u)
+
+            def on_grid(c: float, h: float = step_u) -> float:  # the scan's clocks: -bound + k step
+                return float(-bounds[0] + np.round((c + bounds[0]) / h) * h)
+
+            c4 = [on_grid(c) for c in np.arange(-bounds[0], bounds[0] + 1e-9, 4 * step_u)]
             scan_grid = "coarse"
             if clock_flat:
                 every = np.arange(-bounds[0], bounds[0] + 1e-9, step_u)  # every clock the scan may take
                 anchored = _anchored_scan(full, theta, train, inside_f[train], every, lam, dv_full)
                 scan_grid = "coarse" if anchored is None else "full, anchored"
                 scan = scan if anchored is None else anchored[0]
-            v2 = np.array([scan(c) for c in c2])
-            found: dict[float, float] = {float(c2[i]): float(v2[i]) for i in range(len(v2))}
-            for i in _lowest_minima(v2, 3):
-                for c in (c2[i] - step_u, c2[i] + step_u):
-                    if abs(c) <= bounds[0] + 1e-9 and float(c) not in found:
-                        found[float(c)] = scan(c)
+            # every fourth step first, then the steps two and then one away from the three best
+            # local minima so far. Measured (session 20, the captured validation cases at 32^3,
+            # seeds 0, 2, 3, 5, the R=2 case, 48^3, 64^3): the same candidates and results as
+            # every other step and then its neighbours, with 25 fits instead of 32 (the clock
+            # search 13.5 -> 11.5 s at 64^3); the coarse grid's valley around the true clock is
+            # about 200 ms wide
+            found: dict[float, float] = {c: scan(c) for c in c4}
+            for h in (2 * step_u, step_u):
+                c_found = np.array(sorted(found))
+                v_found = np.array([found[float(c)] for c in c_found])
+                for i in _lowest_minima(v_found, 3):
+                    for c in (c_found[i] - h, c_found[i] + h):
+                        c = on_grid(c)
+                        if abs(c) <= bounds[0] + 1e-9 and c not in found:
+                            found[c] = scan(c)
             cs = np.array(sorted(found))
             v = np.array([found[float(c)] for c in cs])
             minima = clock_candidates(v)

@@ -303,7 +303,7 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     assert abs(scan["best_correction_s"] - 0.06) <= 0.02 + 1e-9  # the truth: 60 ms
     # the scan's curve; the candidates are its minima, each refined between its neighbours
     c, v = np.array(scan["scan_corrections_s"]), np.array(scan["scan_residuals"])
-    assert len(c) == len(v) > 20 and (np.diff(c) > 0).all()
+    assert len(c) == len(v) > 13 and (np.diff(c) > 0).all()  # every fourth step (13) and more beside the minima
     assert min(abs(np.array(scan["candidates_s"]) - c[v.argmin()])) <= 0.02 + 1e-9
     assert ref["delta"]["rotation_deg"] == [0.0, 0.0, 0.0]  # not refined: left at the start
     used = ref["refined"]["clock_offset_s"] if ref["accepted"] else 12.44
