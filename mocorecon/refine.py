@@ -20,8 +20,8 @@ phase; the NUFFT's derivative in its sample positions is
 - **Coarse to fine**: a grid of twice the voxel size (the central k-space) first, then the
   full grid. The residual is not convex in the clock offset (a move lasting 0.1 s makes
   bumps of that width), so the clock is first scanned over its bounds on the coarse grid (in
-  40 ms steps, then 20 ms ones beside the three best local minima: measured, the same
-  candidates as 20 ms steps throughout, in 2/3 of the time) and its three best local minima,
+  80 ms steps, then 40 ms and 20 ms ones beside the three best local minima so far: measured,
+  the same candidates as 20 ms steps throughout, in half the time) and its three best local minima,
   plus up to 5 points of a plateau the coarse grid cannot resolve (:func:`clock_candidates`),
   judged on the full grid (each at the scan's parabolic minimum beside it, with the dominant
   state's maps for every readout: ``x`` fitted once to the readouts that no candidate moves, then
@@ -80,9 +80,10 @@ phase; the NUFFT's derivative in its sample positions is
   lowers the held-out residual significantly: a paired test over the held-out readouts whose
   motion the refinement changes (by at least a tenth of a voxel; a clock fix changes only
   those near the moves), on the log of the ratio of each readout's residuals (mean over
-  its standard error, ``z > held_out_z = 3``). Bounds: +-5 deg and +-5 mm on ``dX``, +-0.5 s
-  on the clock. A refined X with any parameter within 95% of its bound goes back to its start
-  (likewise the clock), and the rest is tested alone (``residual.at_bound``,
+  its standard error, ``z > held_out_z = 3``), each with ``x`` fitted by CG to a relative
+  residual of :data:`_HELD_OUT_TOLERANCE` (at most :data:`_HELD_OUT_ITERATIONS`). Bounds:
+  +-5 deg and +-5 mm on ``dX``, +-0.5 s on the clock. A refined X with any parameter within
+  95% of its bound goes back to its start (likewise the clock), and the rest is tested alone (``residual.at_bound``,
   ``reset_to_start``, ``path_result``): the box stopped a path, the data found no minimum there
   (measured on the outside data, from X 3 deg off: X ran to 5 deg on one axis, 6.1 deg from the
   truth, and the test, carried by the clock's genuine fix, accepted it; the image got worse).
@@ -150,7 +151,7 @@ _ANCHOR_ITERATIONS = 12
 #: tests (session 20, the same theta; z, and the two fits' iterations): the R=2 case 3.95 at 12
 #: iterations, 2.80 at 8 (the held-out residual after refinement 0.128 and 0.280: the fit far
 #: from converged), 4.19 at this tolerance (15 / 15); 32^3 4.30 at 12, 4.32 here (10 / 8); 48^3
-#: 4.96 at 12, 4.87 here (8 / 7); 64^3 about 6 / 6 iterations (the residual 0.0057 / 0.0061 after 6).
+#: 4.96 at 12, 4.87 here (8 / 7); 64^3 6.41 at 12, 6.65 here (6 / 7: the residual 0.0057 / 0.0061 after 6).
 _HELD_OUT_TOLERANCE = 0.006
 _HELD_OUT_ITERATIONS = 24
 #: The held-out fits by preconditioned CG (:func:`_preconditioner`): nearer the converged fits
