@@ -137,12 +137,12 @@ FULL: tuple[Scenario, ...] = (
              {"matrix": (32, 32, 32), **_SUDDEN}, "refine", _REFINE_LIMITS,
              note="rotation of X: target 0.5 deg met on this seed (measured 0.33 deg), not on others (0.60-1.50 "
                   "deg on seeds 2, 3, 5) nor at 64^3 (1.36 deg: README); time: target 5x met in some runs "
-                  "(measured 4.7-6.0x, the plain recon 1.8-2.3 s); the image and clock limits are the issue's "
+                  "(measured 4.7-6.0x, the plain recon 1.8-3.1 s); the image and clock limits are the issue's "
                   "targets"),
     Scenario("refinement_48", "the refinement case at 48^3 (a longer scan: the coarse grid misses the moves)",
              {"matrix": (48, 48, 48), **_SUDDEN}, "refine", _REFINE_LIMITS,
              note="rotation of X: target 0.5 deg met (measured 0.34 deg; the limit is the 32^3 case's); time: "
-                  "target 5x met (measured 3.8-4.3x); the image and clock limits are the issue's targets"),
+                  "target 5x met in most runs (measured 3.8-5.4x); the image and clock limits are the issue's targets"),
 )
 
 #: The quick suite (under 3 minutes; smaller grids, fewer scenarios). Its thresholds were set
