@@ -859,11 +859,11 @@ def _paired_z(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Tens
     at the k-space centre (most of the energy) do not set the scatter alone. Returns (relative
     held-out residual at a, at b, z, readouts tested)."""
     with torch.no_grad():
-        xa = prob_a.solve_x(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, _HELD_OUT_PRECONDITION,
-                            _HELD_OUT_TOLERANCE)
+        xa = prob_a.solve_x(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS,
+                            precondition=_HELD_OUT_PRECONDITION, tolerance=_HELD_OUT_TOLERANCE)
         ra = prob_a.residual_per_readout(theta_a, xa, hold, m_ho)
-        xb = prob_b.solve_x(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS, _HELD_OUT_PRECONDITION,
-                            _HELD_OUT_TOLERANCE)
+        xb = prob_b.solve_x(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS,
+                            precondition=_HELD_OUT_PRECONDITION, tolerance=_HELD_OUT_TOLERANCE)
         rb = prob_b.residual_per_readout(theta_b, xb, hold, m_ho)
     norm = prob_a.data_energy(hold, m_ho)
     keep = m_ho.any(1).numpy() if tested is None else tested
@@ -1051,8 +1051,13 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
 
             step_u = clock_search_step_s / _SCALE[0]
 
-            def on_grid(c: float, h: float = step_u) -> float:  # the scan's clocks: -bound + k step
-                return float(-bounds[0] + np.round((c + bounds[0]) / h) * h)
+            def on_grid(c: float, step: float = step_u) -> float:
+                # the scan's clocks (scaled units, 10 ms): -bound + k step
+                return float(-bounds[0] + np.round((c + bounds[0]) / step) * step)
+
+            def curve(pts: dict[float, float]) -> tuple[np.ndarray, np.ndarray]:  # the clocks so far, sorted
+                cs_ = np.array(sorted(pts))
+                return cs_, np.array([pts[float(c)] for c in cs_])
 
             c4 = [on_grid(c) for c in np.arange(-bounds[0], bounds[0] + 1e-9, 4 * step_u)]
             scan_grid = "coarse"
@@ -1068,16 +1073,14 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             # search 13.5 -> 11.5 s at 64^3); the coarse grid's valley around the true clock is
             # about 200 ms wide
             found: dict[float, float] = {c: scan(c) for c in c4}
-            for h in (2 * step_u, step_u):
-                c_found = np.array(sorted(found))
-                v_found = np.array([found[float(c)] for c in c_found])
+            for h in (2 * step_u, step_u):  # the neighbours' offset
+                c_found, v_found = curve(found)
                 for i in _lowest_minima(v_found, 3):
                     for c in (c_found[i] - h, c_found[i] + h):
                         c = on_grid(c)
                         if abs(c) <= bounds[0] + 1e-9 and c not in found:
                             found[c] = scan(c)
-            cs = np.array(sorted(found))
-            v = np.array([found[float(c)] for c in cs])
+            cs, v = curve(found)
             minima = clock_candidates(v)
             # (a fit per candidate: 5 CG iterations from zero; measured, the same ranking as after 12;
             # the candidates differ by several times what more iterations change)
