@@ -31,8 +31,8 @@ phase; the NUFFT's derivative in its sample positions is
   all parameters follows: 3 steps on the coarse grid in the clock and X's rotation only (its
   minimum in X's translation is biased: measured, with it X ends 4-5x farther from the truth
   at 48^3 and 64^3), then 4 on the full grid in all the identifiable directions. The steps
-  are Gauss-Newton with the curvature at fixed ``x`` (``2 Re J^H J``, ``J`` by forward differences of the
-  prediction), corrected by BFGS updates from the projected gradients (the fixed-``x``
+  are Gauss-Newton with the curvature at fixed ``x`` (``2 Re J^H J``, ``J`` the prediction's
+  Jacobian, :meth:`_Problem.jacobian`), corrected by BFGS updates from the projected gradients (the fixed-``x``
   curvature overstates the projected problem's, so plain steps fall short).
 - **A clock the coarse grid cannot see**: a small change of the clock moves only the readouts
   acquired during the moves; where those all lie outside the coarse grid's central k-space, the
@@ -59,9 +59,9 @@ phase; the NUFFT's derivative in its sample positions is
 - **Coil compression**: the data and the maps take one SVD coil transform keeping
   ``coil_energy`` (95%) of the data's energy (6 -> 4 coils on the validation case: 1.4x faster,
   the same image; 90%, 3 coils, measured to lose the clock).
-- **Identifiability**: the curvature (Gauss-Newton, from central differences of the
-  prediction) is computed at the start; only its directions that the data determine to better
-  than ``identifiable_std`` (0.5 deg / 0.5 mm / 5 ms) are refined, the others stay at their start.
+- **Identifiability**: the curvature (Gauss-Newton, from the prediction's Jacobian) is
+  computed at the start; only its directions that the data determine to better than
+  ``identifiable_std`` (0.5 deg / 0.5 mm / 5 ms) are refined, the others stay at their start.
   That curvature is at fixed ``x``; the projected residual's (``x`` re-solved at every theta,
   :meth:`_Problem.reduced_curvature`) is lower, so each direction's uncertainty with ``x``
   free is larger (2.1-7.6x on the validation cases at 32^3 and 48^3): the sidecar reports both
@@ -303,8 +303,9 @@ class _Problem:
             -1, mask.shape[1])[mask]
 
     def predict(self, x: Tensor, om: Tensor, phi: Tensor, st: Tensor) -> Tensor:
-        """``E(theta) x`` (C, K) at the positions and phases of :meth:`positions`, each readout
-        with its motion state's maps (one NUFFT per state)."""
+        """``E(theta) x`` (..., C, K) of images ``x`` (..., *box) at the positions and phases of
+        :meth:`positions`, each readout with its motion state's maps (one NUFFT per state)."""
+        x = x.unsqueeze(-len(self.im_size) - 1)  # (..., 1, *box): the coils' axis
         if self.maps.shape[0] == 1:
             pred = nufft_forward(self.maps[0] * x, om, backend=self.backend, eps=_PREDICT_EPS)
         else:
@@ -316,7 +317,7 @@ class _Problem:
                     parts.append(nufft_forward(self.maps[s] * x, om[:, order[start:start + c]].contiguous(),
                                                backend=self.backend, eps=_PREDICT_EPS))
                 start += c
-            pred = torch.cat(parts, dim=1)[:, torch.argsort(order)]
+            pred = torch.cat(parts, dim=-1)[..., torch.argsort(order)]
         return pred * torch.polar(torch.ones_like(phi), -phi).to(pred.dtype)
 
     def motion(self, theta: Tensor) -> Tensor:
@@ -428,22 +429,47 @@ class _Problem:
                 return x, math.nan
             return x, float(self.relative(op.forward(x), y))
 
-    def jacobian(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int], h: float = 0.05,
-                 central: bool = True) -> Tensor:
-        """``d E(theta) x / d theta`` (f, C, K) in the ``free`` parameters at fixed ``x``, by central
-        (or forward) differences, step ``h`` scaled units; the samples keep their motion states.
-        One NUFFT per parameter and side, where a gradient of the residual costs four."""
+    def jacobian(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int],
+                 h: float = 0.05) -> Tensor:
+        """``d E(theta) x / d theta`` (f, C, K) in the ``free`` parameters at fixed ``x``; the
+        samples keep their motion states. Analytic in the NUFFT: ``E x`` at sample ``j`` is
+        ``exp(-i phi_j) P_j`` with ``P = F(omega) (C x)``, so
+        ``dE x / d theta_i = exp(-i phi) (sum_d D_d d omega_d / d theta_i - i P d phi / d theta_i)``
+        with ``D_d = F(omega) (C x (-i u_d))`` (the positions' derivative, as in
+        :class:`~mocorecon.operators.nufft._ForwardInPositions`): one batch of four NUFFTs for
+        any number of parameters. The geometry's derivative (``d omega``, ``d phi``; no NUFFT)
+        by central differences of the readouts' motion, step ``h`` scaled units: positions and
+        phases are linear in the motion (``k4' = B^T k4``)."""
         with torch.no_grad():
             st = self.states(theta, rows, mask)
-            p0 = None if central else self.predict(x, *self.positions(theta, rows, mask), st)
-            cols = []
+            active = mask.any(1)  # as :meth:`positions`
+            rows_a, mask_a = (rows, mask) if bool(active.all()) else (rows[active], mask[active])
+            om, phi = self.positions(theta, rows, mask)
+            clamped = om.abs() >= math.pi  # held on the box's edge: the positions do not move there
+            k4 = torch.cat([self.k_nom[rows_a], torch.zeros_like(self.k_nom[rows_a][..., :1])], dim=-1)
+            dom, dphi = [], []
             for i in free:
                 e = torch.zeros_like(theta)
                 e[i] = h
-                plus = self.predict(x, *self.positions(theta + e, rows, mask), st)
-                cols.append((plus - self.predict(x, *self.positions(theta - e, rows, mask), st)) / (2 * h)
-                            if p0 is None else (plus - p0) / h)
-            return torch.stack(cols)
+                dB = (self._motion(theta + e) - self._motion(theta - e))[rows_a] / (2 * h)  # (r, 4, 4)
+                d4 = torch.einsum("rji,rsj->rsi", dB, k4)[mask_a]  # (K, 4): d(B^T k4)
+                d_om = (d4[:, :3] * self.dv).T.masked_fill(clamped, 0.0)  # (3, K) rad/voxel
+                d_phi = d4[:, 3] if self.box is None else d4[:, 3] + self.box.phase(d_om)
+                dom.append(d_om)
+                dphi.append(d_phi)
+            nd = len(self.im_size)
+            images = [x]
+            for d in range(nd):
+                shape = [1] * nd
+                shape[d] = self.im_size[d]
+                u = (torch.arange(self.im_size[d], dtype=x.real.dtype) - self.im_size[d] // 2).reshape(shape)
+                images.append(x * (-1j * u).to(x.dtype))
+            P = self.predict(torch.stack(images), om, torch.zeros_like(phi), st)  # (1 + nd, C, K)
+            rot = torch.polar(torch.ones_like(phi), -phi).to(P.dtype)
+            D = torch.stack(dom).to(P.real.dtype)  # (f, nd, K)
+            J = torch.einsum("dck,fdk->fck", P[1:], D.to(P.dtype))
+            J = J - 1j * P[0][None] * torch.stack(dphi).to(P.real.dtype)[:, None].to(P.dtype)
+            return J * rot
 
     def data_energy(self, rows: Tensor, mask: Tensor) -> float:
         """``||y||^2`` over the samples ``mask`` (r, S) of ``rows`` (units of ``y`` squared)."""
@@ -470,7 +496,7 @@ class _Problem:
         """Gauss-Newton curvature (f, f) of the variable-projection residual ``min_x ||E(theta) x
         - y||^2 / ||y||^2`` in the ``free`` parameters, at ``x`` (its minimiser at theta):
         ``2 Re (J^H J - (E^H J)^H (E^H E + lam)^-1 E^H J) / ||y||^2``, with ``J`` the Jacobian of
-        ``E(theta) x`` (:meth:`jacobian`, central differences, unless given). The second term is
+        ``E(theta) x`` (:meth:`jacobian`, unless given). The second term is
         what re-solving ``x`` at every theta absorbs: the curvature at fixed ``x`` (the first
         term alone, :meth:`gauss_newton`) overstates the projected problem's several times over
         in the directions an image shift can mimic, and Newton steps with it fall that much
@@ -1162,10 +1188,12 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         # Gauss-Newton steps reach the residual's minimum in 4 steps, and on the 32^3 and 48^3
         # grids that minimum is 3.5-4.6 deg from the true X (model error: on data made by this
         # model they end 0.18 deg off); these shorter steps stop about 1 deg off (README,
-        # "Where the bias comes from"). Gauss-Newton from forward differences of the prediction
-        # (one NUFFT a parameter; BFGS corrects it anyway): measured, 3.5x faster than the
-        # Hessian from differences of the gradient, and X 0.01-0.1 deg nearer the truth.
-        Hs = prob.gauss_newton(prob.jacobian(theta, x_tr, train, m_tr, free_idx, central=False), train, m_tr)
+        # "Where the bias comes from"). Gauss-Newton from the prediction's Jacobian (BFGS corrects
+        # it anyway): measured, with forward differences of the prediction, 3.5x faster than the
+        # Hessian from differences of the gradient, and X 0.01-0.1 deg nearer the truth; the
+        # analytic Jacobian (session 21) is 1.6-3x faster again, with the same X on the 7
+        # captured validation cases (within 0.03 deg).
+        Hs = prob.gauss_newton(prob.jacobian(theta, x_tr, train, m_tr, free_idx), train, m_tr)
         Bs = sub[free_idx]  # (f, k)
         Hz = Bs.T @ Hs @ Bs + 1e-9 * np.eye(Bs.shape[1])
         lap(f"stage{stage + 1}_curvature_s")

@@ -211,7 +211,7 @@ def test_reduced_curvature_is_the_hessian_of_the_projected_residual() -> None:
     assert np.allclose(H, ref, rtol=1e-3, atol=1e-4 * np.abs(ref).max()), (H, ref)  # measured: 1e-5 apart
     # the fixed-x Gauss-Newton curvature (the steps'), against second differences of the
     # residual at fixed x (near-zero residual: Gauss-Newton is the Hessian there) ...
-    fixed = prob.gauss_newton(prob.jacobian(zero, x0, rows, mask, free, central=False), rows, mask)
+    fixed = prob.gauss_newton(prob.jacobian(zero, x0, rows, mask, free), rows, mask)
 
     def at_x0(theta: torch.Tensor) -> float:
         with torch.no_grad():
@@ -811,3 +811,69 @@ def test_anchored_judge_picks_the_clock_the_data_were_made_with() -> None:
     values = [scan(float(c)) for c in candidates]
     assert int(np.argmin(values)) == 2 and values[2] < 0.5 * min(values[:2] + values[3:])
     assert x.shape == prob.im_size
+
+
+@pytest.mark.parametrize("extent", [0.8, 1.0])
+def test_jacobian_matches_differences_of_an_explicit_dft(extent: float, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``d E(theta) x / d theta`` (the NUFFT's derivative in the positions times the geometry's)
+    against central differences of the same model written as an explicit DFT (complex128),
+    with two motion states' maps, a solve box smaller than the grid and the readouts of a
+    tilting log, for all 7 parameters (the NUFFTs at 1e-10, not the predictions' 1e-4). With the
+    whole k-space box (``extent`` 1), some rotated samples leave it and are held on its edge:
+    their positions do not move there."""
+    import mocorecon.refine as refine
+    from mocorecon.refine import _Problem
+
+    monkeypatch.setattr(refine, "_PREDICT_EPS", 1e-10)
+    gen = torch.Generator().manual_seed(5)
+    N, C, R, S = (10, 8, 6), 2, 12, 8
+    maps = torch.zeros(2, C, *N, dtype=torch.complex128)
+    maps[:, :, 2:8] = torch.randn(2, C, 6, *N[1:], dtype=torch.complex128, generator=gen)  # a box of 6 along x
+    dv = torch.tensor([2.0, 2.5, 3.0], dtype=torch.float64)
+    ky, kz = torch.meshgrid(torch.arange(4) - 2, torch.arange(3) - 1, indexing="ij")
+    k = torch.zeros(R, S, 3, dtype=torch.float64)
+    k[..., 0] = ((torch.arange(S) - S // 2) * 2 * math.pi / (S * dv[0]))[None]
+    k[..., 1] = (ky.reshape(-1, 1) * 2 * math.pi / (N[1] * dv[1])).expand(R, S)
+    k[..., 2] = (kz.reshape(-1, 1) * 2 * math.pi / (N[2] * dv[2])).expand(R, S)
+    k = k * extent  # 0.8: inside the k-space box at every pose below
+    times = torch.linspace(0.0, 1.1, R, dtype=torch.float64) + 100.0
+    log, X0 = _tilting_log(8.0, [3.0, -2.0, 4.0])
+    y = torch.zeros(C, R, S, dtype=torch.complex128)
+    theta = torch.tensor([1.5, 0.7, -0.4, 0.9, 0.5, -1.2, 0.8], dtype=torch.float64)  # 15 ms, deg, mm
+
+    def problem(poses: torch.Tensor | None) -> _Problem:
+        return _Problem(y, k, times, log, X0, 12.5, 100.0, torch.eye(4, dtype=torch.float64), maps, dv, "finufft",
+                        torch.complex128, state_poses=poses)
+
+    with torch.no_grad():  # two states: the first readout's pose and the last one's
+        prob = problem(problem(None).motion(theta)[[0, -1]])
+    assert prob.box is not None and prob.im_size == (6, 8, 6)
+    x = torch.randn(*prob.im_size, dtype=torch.complex128, generator=gen)
+    rows = torch.arange(R)
+    mask = torch.ones(R, S, dtype=torch.bool)
+    mask[0, :3] = False
+    st = prob.states(theta, rows, mask)
+    assert len(torch.unique(st)) == 2
+    edge = int((prob.positions(theta, rows, mask)[0].abs() >= math.pi).sum())
+    assert (edge > 0) == (extent == 1.0), edge
+    grids = torch.meshgrid(*[torch.arange(n, dtype=torch.float64) - n // 2 for n in prob.im_size], indexing="ij")
+    u = torch.stack([g.reshape(-1) for g in grids])  # (3, V) voxels, the box's centre at 0
+
+    def dft(th: torch.Tensor) -> torch.Tensor:  # (C, K): the model, each sample with its state's maps
+        om, phi = prob.positions(th, rows, mask)
+        F = torch.exp(-1j * (om.T @ u)) * torch.exp(-1j * phi)[:, None]  # (K, V)
+        cx = (prob.maps * x).reshape(2, C, -1)[:, :, None, :]  # (states, C, 1, V)
+        return (F[None, None] * cx).sum(-1).gather(0, st[None, None].expand(1, C, -1))[0]
+
+    with torch.no_grad():
+        J = prob.jacobian(theta, x, rows, mask, list(range(7)))
+        h = 1e-3
+        for i in range(7):
+            e = torch.zeros(7, dtype=torch.float64)
+            e[i] = h
+            ref = (dft(theta + e) - dft(theta - e)) / (2 * h)
+            assert float(ref.norm()) > 0
+            # (measured: 1e-10 for the translation, 7e-9 for the clock, 1.3e-7 for the rotation:
+            # the geometry's central differences; finite differences of the NUFFT's predictions at
+            # their tolerance 1e-4 in complex64 are 2e-3 to 5e-3 off on the validation case)
+            assert float((J[i] - ref).norm()) < 1e-6 * float(ref.norm()), i
