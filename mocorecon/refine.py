@@ -32,8 +32,8 @@ phase; the NUFFT's derivative in its sample positions is
   minimum in X's translation is biased: measured, with it X ends 4-5x farther from the truth
   at 48^3 and 64^3), then 4 on the full grid in all the identifiable directions. The steps
   are Gauss-Newton with the curvature at fixed ``x`` (``2 Re J^H J``, ``J`` the prediction's
-  Jacobian, :meth:`_Problem.jacobian`), corrected by BFGS updates from the projected gradients (the fixed-``x``
-  curvature overstates the projected problem's, so plain steps fall short).
+  Jacobian, :meth:`_Problem.jacobian`), corrected by BFGS updates from the projected gradients
+  (the fixed-``x`` curvature overstates the projected problem's, so plain steps fall short).
 - **A clock the coarse grid cannot see**: a small change of the clock moves only the readouts
   acquired during the moves; where those all lie outside the coarse grid's central k-space, the
   clock's curvature there is 0 at the start (measured at 96^3 on the validation case: the clock
@@ -1191,8 +1191,9 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         # "Where the bias comes from"). Gauss-Newton from the prediction's Jacobian (BFGS corrects
         # it anyway): measured, with forward differences of the prediction, 3.5x faster than the
         # Hessian from differences of the gradient, and X 0.01-0.1 deg nearer the truth; the
-        # analytic Jacobian (session 21) is 1.6-3x faster again, with the same X on the 7
-        # captured validation cases (within 0.03 deg).
+        # analytic Jacobian (session 21) is 1.4-1.8x faster again (0.47-0.51 -> 0.28-0.34 s on
+        # the full grid at 32^3), with the same X on the 7 captured validation cases (within
+        # 0.03 deg).
         Hs = prob.gauss_newton(prob.jacobian(theta, x_tr, train, m_tr, free_idx), train, m_tr)
         Bs = sub[free_idx]  # (f, k)
         Hz = Bs.T @ Hs @ Bs + 1e-9 * np.eye(Bs.shape[1])

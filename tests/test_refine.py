@@ -852,6 +852,7 @@ def test_jacobian_matches_differences_of_an_explicit_dft(extent: float, monkeypa
     rows = torch.arange(R)
     mask = torch.ones(R, S, dtype=torch.bool)
     mask[0, :3] = False
+    mask[1] = False  # a readout without samples (:meth:`_Problem.positions` skips it)
     st = prob.states(theta, rows, mask)
     assert len(torch.unique(st)) == 2
     edge = int((prob.positions(theta, rows, mask)[0].abs() >= math.pi).sum())
