@@ -123,7 +123,7 @@ from .kspace.augmented import AugmentedKspace, augment_kspace, grid_box_mask
 from .motion.interpolation import PoseLog
 from .motion.states import pose_features
 from .operators.encoding import EncodingOperator
-from .operators.nufft import nufft_forward, resolve_backend
+from .operators.nufft import nufft_forward, position_derivative_images, resolve_backend
 from .operators.preconditioner import circulant_preconditioner
 from .operators.support import box_of_maps
 from .options import REFINABLE
@@ -252,6 +252,13 @@ def _rigid(theta: Tensor) -> Tensor:
     return torch.cat([top, out[3:]], dim=0)
 
 
+def _with_samples(rows: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """``rows`` (r,) and ``mask`` (r, S) less the readouts without a sample in ``mask`` (the
+    coarse grid keeps about a quarter of them)."""
+    active = mask.any(1)
+    return (rows, mask) if bool(active.all()) else (rows[active], mask[active])
+
+
 def _nearest_states(B: Tensor, state_features: Tensor) -> Tensor:
     """The motion state (index into ``state_features``, (n_states, 6): pose features at 60 mm)
     nearest to each readout's logical-frame motion ``B`` (r, 4, 4), mm: (r,)."""
@@ -348,10 +355,8 @@ class _Problem:
         return augment_kspace(self.k_nom[rows], self.motion(theta)[rows])
 
     def positions(self, theta: Tensor, rows: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-        """Rotated positions (3, K) rad/voxel and phases (K,) of the samples ``mask`` of ``rows``."""
-        active = mask.any(1)  # only the readouts with samples (the coarse grid keeps about a quarter)
-        if not bool(active.all()):
-            rows, mask = rows[active], mask[active]
+        """Rotated positions (3, K) rad/voxel and phases (K,) rad of the samples ``mask`` of ``rows``."""
+        rows, mask = _with_samples(rows, mask)
         aug = self.augmented(theta, rows)
         om = (aug.k_rotated * self.dv)[mask].T.clamp(-math.pi, math.pi)
         phi = aug.phi[mask] if self.box is None else aug.phi[mask] + self.box.phase(om)
@@ -431,40 +436,33 @@ class _Problem:
 
     def jacobian(self, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, free: list[int],
                  h: float = 0.05) -> Tensor:
-        """``d E(theta) x / d theta`` (f, C, K) in the ``free`` parameters at fixed ``x``; the
-        samples keep their motion states. Analytic in the NUFFT: ``E x`` at sample ``j`` is
-        ``exp(-i phi_j) P_j`` with ``P = F(omega) (C x)``, so
+        """``d E(theta) x / d theta`` (f, C, K) in the ``free`` parameters at fixed ``x`` (units of
+        ``y`` per scaled unit of theta: 10 ms, deg, mm); the samples keep their motion states.
+        Analytic in the NUFFT: ``E x`` at sample ``j`` is ``exp(-i phi_j) P_j`` with
+        ``P = F(omega) (C x)``, so
         ``dE x / d theta_i = exp(-i phi) (sum_d D_d d omega_d / d theta_i - i P d phi / d theta_i)``
-        with ``D_d = F(omega) (C x (-i u_d))`` (the positions' derivative, as in
-        :class:`~mocorecon.operators.nufft._ForwardInPositions`): one batch of four NUFFTs for
+        with ``D_d = F(omega) (C x (-i u_d))`` (the positions' derivative,
+        :func:`~mocorecon.operators.nufft.position_derivative_images`): one batch of four NUFFTs for
         any number of parameters. The geometry's derivative (``d omega``, ``d phi``; no NUFFT)
         by central differences of the readouts' motion, step ``h`` scaled units: positions and
         phases are linear in the motion (``k4' = B^T k4``)."""
         with torch.no_grad():
             st = self.states(theta, rows, mask)
-            active = mask.any(1)  # as :meth:`positions`
-            rows_a, mask_a = (rows, mask) if bool(active.all()) else (rows[active], mask[active])
+            rows_a, mask_a = _with_samples(rows, mask)  # as :meth:`positions`
             om, phi = self.positions(theta, rows, mask)
             clamped = om.abs() >= math.pi  # held on the box's edge: the positions do not move there
-            k4 = torch.cat([self.k_nom[rows_a], torch.zeros_like(self.k_nom[rows_a][..., :1])], dim=-1)
             dom, dphi = [], []
             for i in free:
                 e = torch.zeros_like(theta)
                 e[i] = h
                 dB = (self._motion(theta + e) - self._motion(theta - e))[rows_a] / (2 * h)  # (r, 4, 4)
-                d4 = torch.einsum("rji,rsj->rsi", dB, k4)[mask_a]  # (K, 4): d(B^T k4)
-                d_om = (d4[:, :3] * self.dv).T.masked_fill(clamped, 0.0)  # (3, K) rad/voxel
-                d_phi = d4[:, 3] if self.box is None else d4[:, 3] + self.box.phase(d_om)
+                d_aug = augment_kspace(self.k_nom[rows_a], dB)  # d(B^T k4): linear in the motion
+                d_om = (d_aug.k_rotated * self.dv)[mask_a].T.masked_fill(clamped, 0.0)  # (3, K) rad/voxel
+                d_phi = d_aug.phi[mask_a] if self.box is None else d_aug.phi[mask_a] + self.box.phase(d_om)
                 dom.append(d_om)
                 dphi.append(d_phi)
-            nd = len(self.im_size)
-            images = [x]
-            for d in range(nd):
-                shape = [1] * nd
-                shape[d] = self.im_size[d]
-                u = (torch.arange(self.im_size[d], dtype=x.real.dtype) - self.im_size[d] // 2).reshape(shape)
-                images.append(x * (-1j * u).to(x.dtype))
-            P = self.predict(torch.stack(images), om, torch.zeros_like(phi), st)  # (1 + nd, C, K)
+            images = torch.stack([x, *position_derivative_images(x, self.im_size)])
+            P = self.predict(images, om, torch.zeros_like(phi), st)  # (1 + nd, C, K)
             rot = torch.polar(torch.ones_like(phi), -phi).to(P.dtype)
             D = torch.stack(dom).to(P.real.dtype)  # (f, nd, K)
             J = torch.einsum("dck,fdk->fck", P[1:], D.to(P.dtype))

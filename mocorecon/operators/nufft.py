@@ -29,8 +29,8 @@ from torch import Tensor
 from ..errors import ConfigError, InputError
 from .base import LinearOperator
 
-__all__ = ["NUFFT", "available_backends", "fast_options", "nufft_forward", "resolve_backend", "side_by_side",
-           "BACKENDS"]
+__all__ = ["NUFFT", "available_backends", "fast_options", "nufft_forward", "position_derivative_images",
+           "resolve_backend", "side_by_side", "BACKENDS"]
 
 from ..options import BACKENDS
 
@@ -340,6 +340,20 @@ class NUFFT(LinearOperator):
         return f"im_size={self.im_size}, n_samples={self.n_samples}, backend={self.backend!r}"
 
 
+def position_derivative_images(x: Tensor, im_size: Sequence[int]) -> list[Tensor]:
+    """``[x (-i u_1), ..., x (-i u_nd)]``, each shaped like ``x`` (..., *N): the images whose
+    type-2 NUFFTs are the derivatives of ``F(omega) x`` in the positions ``omega_d`` (rad/voxel),
+    ``u = n - N//2`` the voxel index from the grid's centre (the fftshift convention)."""
+    nd = len(im_size)
+    out = []
+    for d, n in enumerate(im_size):
+        shape = [1] * nd
+        shape[d] = int(n)
+        u = (torch.arange(int(n), dtype=x.real.dtype, device=x.device) - int(n) // 2).reshape(shape)
+        out.append(x * (-1j * u).to(x.dtype))
+    return out
+
+
 class _ForwardInPositions(torch.autograd.Function):
     """``y = F(omega) x``, differentiable in ``x`` and in the sample positions ``omega``.
 
@@ -361,14 +375,9 @@ class _ForwardInPositions(torch.autograd.Function):
         gx = nufft.adjoint(g) if ctx.needs_input_grad[0] else None
         gw = None
         if ctx.needs_input_grad[1]:
-            nd = len(nufft.im_size)
-            axes = [torch.arange(n, dtype=x.real.dtype, device=x.device) - n // 2 for n in nufft.im_size]
             grads = []
-            for d in range(nd):
-                shape = [1] * nd
-                shape[d] = nufft.im_size[d]
-                u = axes[d].reshape(shape)
-                dy = nufft.forward(x * (-1j * u).to(x.dtype))  # (..., K)
+            for xd in position_derivative_images(x, nufft.im_size):
+                dy = nufft.forward(xd)  # (..., K)
                 grads.append((g.conj() * dy).real.reshape(-1, dy.shape[-1]).sum(0))
             gw = torch.stack(grads).to(torch.float64)
         return gx, gw, None
