@@ -464,9 +464,9 @@ class _Problem:
             images = torch.stack([x, *position_derivative_images(x, self.im_size)])
             P = self.predict(images, om, torch.zeros_like(phi), st)  # (1 + nd, C, K)
             rot = torch.polar(torch.ones_like(phi), -phi).to(P.dtype)
-            D = torch.stack(dom).to(P.real.dtype)  # (f, nd, K)
-            J = torch.einsum("dck,fdk->fck", P[1:], D.to(P.dtype))
-            J = J - 1j * P[0][None] * torch.stack(dphi).to(P.real.dtype)[:, None].to(P.dtype)
+            D = torch.stack(dom).to(P.dtype)  # (f, nd, K) rad/voxel per scaled unit
+            J = torch.einsum("dck,fdk->fck", P[1:], D)
+            J = J - 1j * P[0][None] * torch.stack(dphi).to(P.dtype)[:, None]  # dphi (f, K) rad per scaled unit
             return J * rot
 
     def data_energy(self, rows: Tensor, mask: Tensor) -> float:
