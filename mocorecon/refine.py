@@ -74,13 +74,17 @@ phase; the NUFFT's derivative in its sample positions is
   (A translation of ``X`` enters the motion only through ``(I - R) t``; without motion nothing
   is identifiable.) A direction is also left at its start when no change along it within the
   bounds moves at least 2 held-out readouts by a tenth of a voxel (:func:`_held_out_reach`):
-  the held-out test could never judge it. The sidecar reports the directions and their
+  no held-out readout would show it directly (measured on the outside data: a direction without
+  them ran X to its bounds). The sidecar reports the directions and their
   uncertainty (``identifiable``), and the ones left (``not_identifiable``).
 - **Safeguards**: every 10th readout is held out; the refined theta is accepted only if it
-  lowers the held-out residual significantly: a paired test over the held-out readouts whose
-  motion the refinement changes (by at least a tenth of a voxel; a clock fix changes only
-  those near the moves), on the log of the ratio of each readout's residuals (mean over
-  its standard error, ``z > held_out_z = 3``), each with ``x`` fitted by CG to a relative
+  lowers the held-out residual significantly: a paired test on the log of the ratio of each
+  held-out readout's residuals (mean over its standard error, ``z > held_out_z = 3``), over
+  the held-out readouts whose motion the change moves by a tenth of a voxel (a clock fix moves
+  only those near the moves) or over every one (the image fitted at a better theta predicts
+  the unmoved ones better too): either set may pass; and only if the change moves at least 2
+  readouts (any) by a tenth of a voxel (else it is below what the image resolves), each with
+  ``x`` fitted by CG to a relative
   residual of :data:`_HELD_OUT_TOLERANCE` (at most :data:`_HELD_OUT_ITERATIONS`). Bounds:
   +-5 deg and +-5 mm on ``dX``, +-0.5 s on the clock. A refined X with any parameter within
   95% of its bound goes back to its start (likewise the clock), and the rest is tested alone (``residual.at_bound``,
@@ -133,8 +137,8 @@ __all__ = ["RefinementResult", "clock_candidates", "refine_calibration", "REFINA
 
 #: theta's scaling: one unit is 10 ms, 1 deg or 1 mm.
 _SCALE = np.array([0.01] + [math.radians(1.0)] * 3 + [1.0] * 3)
-#: The held-out test is over the readouts whose motion the refinement moves by at least this
-#: fraction of a voxel (at 60 mm from the centre).
+#: A change of theta counts only if it moves at least 2 readouts by this fraction of a voxel (at
+#: 60 mm from the centre): the held-out test's floor, and a direction's (:func:`_held_out_reach`).
 _HELD_OUT_MOVED_VOXELS = 0.1
 #: Coarse-scan residuals within this fraction of the lowest form a plateau of clock candidates.
 _PLATEAU = 1e-4
@@ -882,6 +886,15 @@ def _paired_z(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Tens
     over its standard error. Per readout, the log of the ratio is scale-free, so the few readouts
     at the k-space centre (most of the energy) do not set the scatter alone. Returns (relative
     held-out residual at a, at b, z, readouts tested)."""
+    before, after, ((z, n),) = _paired_zs(prob_a, theta_a, prob_b, theta_b, train, m_tr, hold, m_ho, lam, [tested])
+    return before, after, z, n
+
+
+def _paired_zs(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Tensor, train: Tensor, m_tr: Tensor,
+               hold: Tensor, m_ho: Tensor, lam: float,
+               tested: list[np.ndarray | None]) -> tuple[float, float, list[tuple[float, int]]]:
+    """:func:`_paired_z` over several sets of readouts ``tested`` from the same two fits: returns
+    (relative held-out residual at a, at b, [(z, readouts tested) for each set])."""
     with torch.no_grad():
         xa = prob_a.solve_x(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS,
                             precondition=_HELD_OUT_PRECONDITION, tolerance=_HELD_OUT_TOLERANCE)
@@ -890,10 +903,15 @@ def _paired_z(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Tens
                             precondition=_HELD_OUT_PRECONDITION, tolerance=_HELD_OUT_TOLERANCE)
         rb = prob_b.residual_per_readout(theta_b, xb, hold, m_ho)
     norm = prob_a.data_energy(hold, m_ho)
-    keep = m_ho.any(1).numpy() if tested is None else tested
-    d = (torch.log(ra.clamp_min(1e-300)) - torch.log(rb.clamp_min(1e-300))).numpy()[keep]
-    z = float(d.mean() / max(d.std(ddof=1) / math.sqrt(len(d)), 1e-300)) if len(d) > 1 else 0.0
-    return float(ra.sum()) / norm, float(rb.sum()) / norm, z, int(len(d))
+    has = m_ho.any(1).numpy()
+    log_ratio = (torch.log(ra.clamp_min(1e-300)) - torch.log(rb.clamp_min(1e-300))).numpy()
+    out = []
+    for keep in tested:
+        d = log_ratio[has if keep is None else keep & has]
+        out.append((float(d.mean() / max(d.std(ddof=1) / math.sqrt(len(d)), 1e-300)) if len(d) > 1 else 0.0,
+                    int(len(d))))
+    return float(ra.sum()) / norm, float(rb.sum()) / norm, out
+
 
 def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_times_s: Any, log_poses: Any,
                        cross_calibration: Any, clock_offset_s: float, reference_time_s: float,
@@ -1296,6 +1314,10 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     # X 3 deg off: X ran to 5 deg on one axis, 6.1 deg from the truth, and the held-out test,
     # carried by the clock's genuine fix, accepted it: the image 0.082 against 0.072 without the
     # refinement): that part goes back to its start, and the rest is tested alone.
+    # the parameters not refined exactly at their start (the subspace's steps leave round-off there)
+    refined_mask = torch.zeros(7, dtype=torch.bool)
+    refined_mask[free_all] = True
+    theta = torch.where(refined_mask, theta, theta0)
     at_bound = _near_bound(theta, bounds)
     th_path = (theta * torch.as_tensor(_SCALE)).numpy()
     reset = (["cross_calibration"] if any(n != "clock_offset_s" for n in at_bound) else []) + \
@@ -1306,21 +1328,29 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         theta = torch.cat([theta0[:1], theta[1:]])
     # held-out check on the full grid: x fitted on the training readouts for each theta, on the
     # samples inside the grid's box both before and after.
-    # Paired test over the held-out readouts: the decrease must stand out of the readout-to-
+    # Paired tests over the held-out readouts: the decrease must stand out of the readout-to-
     # readout scatter of the differences (z > held_out_z), not only be positive; noise fitted on
     # the training readouts lowers the held-out residual by chance about as often as it raises it.
-    # Only the held-out readouts whose motion the refinement changes can tell the two apart
-    # (a clock fix changes only the readouts during and near the moves); the others add the
-    # scatter of two fits of x and nothing else, so the test is over the changed ones.
+    # Two sets of readouts, either may pass: those whose motion the change moves (by a tenth of a
+    # voxel: a clock fix moves only those near the moves), and every one (the image fitted at a
+    # better theta predicts the unmoved ones better too). Measured (README, "The held-out test
+    # over every held-out readout"): a clock fix on the outside data moves 11 of 1280 readouts,
+    # one of them held out, so the first set could not judge it (the calibration was kept, the
+    # image 0.0609 against 0.0568 with it); over all 128, z = 4.2. On the 24x24x16 case whose
+    # clock the coarse grid cannot see, the other way round: z 2.2 over all, accepted over the
+    # moved ones. On the seven captured validation cases both pass.
     m_tr = full.in_band([theta0, theta], train, inside_f[train])
     m_ho = full.in_band([theta0, theta], hold, inside_f[hold])
     with torch.no_grad():
-        moved = _displacement_mm(full.motion(theta)[hold], full.motion(theta0)[hold]).numpy()
-    changed_rows = moved >= _HELD_OUT_MOVED_VOXELS * float(dv_full.min())
-    before, after, z, n_tested = _paired_z(full, theta0, full, theta, train, m_tr, hold, m_ho, lam, changed_rows)
+        moved = _displacement_mm(full.motion(theta), full.motion(theta0)).numpy()  # (R,) every readout
+    moved_rows = moved >= _HELD_OUT_MOVED_VOXELS * float(dv_full.min())
+    n_moved = int(moved_rows.sum())
+    before, after, ((z_moved, n_tested_moved), (z_all, n_tested)) = _paired_zs(
+        full, theta0, full, theta, train, m_tr, hold, m_ho, lam, [moved_rows[hold.numpy()], None])
+    z = max(z_moved, z_all)
     lap("held_out_s")
     changed = bool((theta != theta0).any())
-    accepted = changed and after < before * (1 - 1e-3) and z > held_out_z
+    accepted = changed and n_moved >= 2 and after < before * (1 - 1e-3) and z > held_out_z
     th = (theta * torch.as_tensor(_SCALE)).numpy()
     X_ref = (_rigid(torch.as_tensor(th)) @ X0).numpy()
     clock_ref = float(clock_offset_s + th[0])
@@ -1338,19 +1368,25 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         joint_maps=joint,
         residual={"held_out_before": before, "held_out_after": after, "held_out_z": z,
                   "held_out_readouts": int(len(hold)), "held_out_readouts_tested": n_tested,
+                  "held_out_z_moved": z_moved, "held_out_readouts_moved": n_tested_moved, "held_out_z_all": z_all,
+                  "readouts_moved": n_moved,
                   "training_history": history,
                   **({"at_bound": at_bound, "reset_to_start": reset,
                       "path_result": {"clock_s": float(th_path[0]), "rotation_deg": np.degrees(th_path[1:4]).tolist(),
                                       "translation_mm": th_path[4:].tolist()}} if at_bound else {}),
                   "reason": (f"{' and '.join(reset)} left at the start ({', '.join(at_bound)} within "
                              f"{_NEAR_BOUND:.0%} of the bounds); " if at_bound else "") +
-                            (f"accepted: lower held-out residual (z = {z:.1f})" if accepted else
+                            (f"accepted: lower held-out residual (z = {z_moved:.1f} over the {n_tested_moved} "
+                             f"held-out readouts the change moves, {z_all:.1f} over all {n_tested})" if accepted else
                              "no change left to test" if not changed and at_bound else
                              "no identifiable direction" if not changed else
                              # too few readouts to test: the change is below what the image resolves
-                             f"rejected: the refinement moves {n_tested} held-out readout(s) by a tenth of a voxel or "
-                             "more (at least 2 needed for the test); the calibration is kept" if n_tested < 2 else
-                             f"rejected: held-out residual not significantly lower (z = {z:.1f} <= {held_out_z:g})")},
+                             f"rejected: the refinement moves {n_moved} readout(s) by a tenth of a voxel or "
+                             "more (at least 2 needed for the test); the calibration is kept" if n_moved < 2 else
+                             "rejected: held-out residual not significantly lower "
+                             f"(z = {z_moved:.1f} over the {n_tested_moved} held-out readouts the change moves, "
+                             f"{z_all:.1f} over all {n_tested}; "
+                             f"neither > {held_out_z:g})")},
         timings_s={**timings, "total_s": time.perf_counter() - t0},
     )
     return result

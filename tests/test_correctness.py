@@ -407,9 +407,10 @@ def test_outside_data_refinement_never_makes_the_image_worse(tmp_path) -> None:
     """The calibration refinement on data written independently of mocorecon (moderate motion,
     up to 6.5 deg, mostly a slow drift about one axis), from the true calibration and from one
     3 deg / 3 mm and 100 ms off: whatever it finds, the image it leads to is no worse than the
-    one without it. Measured: from the truth, the model (Walsh maps from the moving data) puts
-    X 7.2 deg away at a held-out z of 2.3 (the image there: 0.083 against 0.057); both are
-    rejected, so both images are the unrefined ones."""
+    one without it, and from the wrong values the clock's fix is found and used. Measured: from
+    the truth, the model (Walsh maps from the moving data) puts X 7.2 deg away (the image there:
+    0.083 against 0.057), and X goes back to its start from its bound; nothing is left to test,
+    so that image is the unrefined one."""
     import json
 
     import nibabel as nib
@@ -439,6 +440,13 @@ def test_outside_data_refinement_never_makes_the_image_worse(tmp_path) -> None:
                 ref = res.stats["refinement"]
                 assert "reason" in ref["residual"] and isinstance(ref["not_identifiable"], list)
         assert err[2] <= 1.02 * err[0], (name, err)
+        if name == "wrong":
+            # the clock's fix moves 11 of 1280 readouts by a tenth of a voxel, one of them held
+            # out: judged over every held-out readout, it is accepted (X goes back to its start
+            # from its bound). Measured: 0.0723 -> 0.0674, the clock 3 ms off.
+            assert ref["accepted"], ref["residual"]["reason"]
+            assert abs(ref["clock_offset_used_s"] - meta["clock_offset_s"]) <= 0.01
+            assert err[2] <= 0.97 * err[0], err
 
 
 # ----------------------------------------------------------------------------- validate

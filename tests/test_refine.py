@@ -292,8 +292,8 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     assert ref["initial"]["clock_offset_s"] == pytest.approx(12.44)
     assert {"held_out_before", "held_out_after", "held_out_z", "reason"} <= set(ref["residual"])
     res = ref["residual"]
-    if res["held_out_readouts_tested"] < 2:  # a slow nod: 60 ms moves no readout by a tenth of a voxel
-        assert not ref["accepted"] and "held-out readout(s) by a tenth of a voxel" in res["reason"]
+    if res["readouts_moved"] < 2:  # a slow nod: 60 ms moves no readout by a tenth of a voxel
+        assert not ref["accepted"] and "readout(s) by a tenth of a voxel" in res["reason"]
     assert len(ref["identifiable"]) == 1  # the clock
     # with x free (re-solved for every clock) the clock is less certain than at fixed x
     assert ref["identifiable"][0]["std_projected_units"] > ref["identifiable"][0]["std_units"]
@@ -681,6 +681,52 @@ def test_held_out_fits_stop_at_the_tolerance(monkeypatch: pytest.MonkeyPatch) ->
     monkeypatch.setattr(MR, "_HELD_OUT_TOLERANCE", 1e-12)
     MR._paired_z(prob, theta0, prob, theta, train, mask[train], hold, mask[hold], 0.1)
     assert [its for its, _ in runs] == [MR._HELD_OUT_ITERATIONS] * 2
+
+
+def test_held_out_statistics_over_two_sets_come_from_one_pair_of_fits(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The acceptance test's two sets of held-out readouts (those the change moves, and all of
+    them) share one pair of fits; each set's statistic is the paired mean of the log residual
+    ratios over its standard error, computed here independently from the per-readout
+    residuals of the same two fits."""
+    import mocorecon.refine as MR
+
+    runs: list[int] = []
+    real_cg = MR.cg
+
+    def counting_cg(*args: Any, **kwargs: Any) -> Any:
+        runs.append(1)
+        return real_cg(*args, **kwargs)
+
+    monkeypatch.setattr(MR, "cg", counting_cg)
+    gen = torch.Generator().manual_seed(5)
+    prob = _two_state_problem(gen, 0.4, 0.5, data=True)
+    R, S = _SMALL_R, _SMALL_N[0]
+    theta0 = torch.zeros(7, dtype=torch.float64)
+    theta = torch.tensor([0.0, 0.5, -0.3, 0.2, 0.4, 0.0, -0.3], dtype=torch.float64)
+    rows = torch.arange(R)
+    hold, train = rows[rows % 10 == 5], rows[rows % 10 != 5]
+    mask = torch.rand(R, S, generator=gen) > 0.05
+    some = np.arange(len(hold)) % 2 == 0
+    before, after, ((z_some, n_some), (z_all, n_all)) = MR._paired_zs(
+        prob, theta0, prob, theta, train, mask[train], hold, mask[hold], 0.1, [some, None])
+    assert len(runs) == 2  # one fit at each theta, for both sets
+    assert (n_some, n_all) == (int(some.sum()), len(hold))
+    # the same fits, by hand
+    fit = {}
+    for name, th in (("a", theta0), ("b", theta)):
+        x = prob.solve_x(th, train, mask[train], None, 0.1, MR._HELD_OUT_ITERATIONS,
+                         precondition=MR._HELD_OUT_PRECONDITION, tolerance=MR._HELD_OUT_TOLERANCE)
+        fit[name] = prob.residual_per_readout(th, x, hold, mask[hold]).numpy()
+    d = np.log(fit["a"]) - np.log(fit["b"])
+    for keep, z in ((some, z_some), (np.ones(len(hold), dtype=bool), z_all)):
+        dk = d[keep]
+        assert z == pytest.approx(dk.mean() / (dk.std(ddof=1) / math.sqrt(len(dk))), rel=1e-6, abs=1e-9)
+    energy = prob.data_energy(hold, mask[hold])
+    assert before == pytest.approx(fit["a"].sum() / energy, rel=1e-6)
+    assert after == pytest.approx(fit["b"].sum() / energy, rel=1e-6)
+    # the single-set form is the same statistic
+    assert MR._paired_z(prob, theta0, prob, theta, train, mask[train], hold, mask[hold], 0.1, some)[2:] == \
+        pytest.approx((z_some, n_some), rel=1e-6)
 
 
 def test_scan_vertex_is_the_parabolas_minimum_between_the_neighbours() -> None:
