@@ -289,6 +289,8 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     # the model's maps: estimated (never the windows of one pose; README, "The maps of the refinement's model")
     assert ref["model_maps"]["method"] in ("walsh", "espirit")
     assert ref["model_maps"].get("calibration_readouts") != "all, in windows of one pose"
+    # a continuous nod: one set of maps (README, "The coil model of a clock-only refinement")
+    assert ref["model_maps"]["coil_mode"] == "dominant" and ref["model_maps"]["readouts_at_held_poses"] < 0.98
     assert ref["initial"]["clock_offset_s"] == pytest.approx(12.44)
     assert {"held_out_before", "held_out_after", "held_out_z", "reason"} <= set(ref["residual"])
     res = ref["residual"]
@@ -310,6 +312,24 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     assert ref["clock_offset_used_s"] == pytest.approx(used)
     assert side["motion"]["clock_offset_s"] == pytest.approx(used)
     assert np.allclose(np.loadtxt(xr), np.loadtxt(data / "xcal.txt"), atol=1e-9)
+
+
+def test_a_clock_only_refinement_of_held_poses_models_the_coils_per_state(tmp_path: Path,
+                                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """One instantaneous step at mid-scan (6 deg / 5 mm; the object holds two poses): the clock
+    alone, 100 ms off, comes back within 10 ms with one set of maps per motion state. Measured:
+    with one set (the dominant pose's, right for a continuous nod) the clock ended 570 ms off."""
+    data = tmp_path / "d"
+    simulate(data, matrix=(32, 32, 24), n_coils=4, seed=1, motion="step", max_rotation_deg=6.0,
+             max_translation_mm=5.0)
+    out = tmp_path / "o.nii.gz"
+    assert main(_recon(data, out, "--refine", "clock_offset", "--clock-offset", "12.4")) == 0  # truth: 12.5
+    capsys.readouterr()
+    ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
+    assert ref["model_maps"]["readouts_at_held_poses"] >= 0.98
+    assert ref["model_maps"]["coil_mode"] == "states"
+    assert ref["refined"]["clock_offset_s"] == pytest.approx(12.5, abs=0.01)
+    assert ref["accepted"]
 
 
 def test_refinement_finds_a_clock_the_coarse_grid_cannot_see(tmp_path: Path,

@@ -424,6 +424,30 @@ def _volume_label(key: tuple[int, ...], keys: list[tuple[int, ...]], s: int | No
     return ", ".join(parts) or ("volume" if s is None else "slice")
 
 
+#: A clock-only refinement models the coils with one set of maps per motion state when at least
+#: this fraction of the readouts lie within the states' tolerance of their state's pose (the
+#: motion is a few held poses), else with one set (README, "The coil model of a clock-only
+#: refinement").
+_HELD_POSES_MIN_FRACTION = 0.98
+#: ... within this fraction of the states' tolerance (0.5 mm of the default 2 mm).
+_HELD_POSE_TOLERANCE = 0.25
+
+
+def _held_pose_fraction(B: Tensor, opt: ReconOptions) -> float:
+    """The fraction of readouts whose logical-frame motion ``B`` (R, 4, 4) lies within
+    ``opt.state_tolerance_mm`` (feature distance at ``opt.state_radius_mm``) of the pose of
+    their motion state (:func:`~mocorecon.motion.states.motion_states`, at most
+    ``opt.max_states``): near 1 when the object holds a few poses (steps, sudden moves), lower
+    under continuous motion (a nod, a drift)."""
+    from ..motion.states import motion_states, pose_features
+
+    st = motion_states(B, max_states=opt.max_states, tolerance_mm=opt.state_tolerance_mm,
+                       radius_mm=opt.state_radius_mm)
+    f = pose_features(B.to(torch.float64), opt.state_radius_mm)
+    dist = torch.linalg.vector_norm(f - f[st.representative][st.index], dim=1)
+    return float((dist <= _HELD_POSE_TOLERANCE * opt.state_tolerance_mm).double().mean())
+
+
 def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarray | None, log_data: Any,
             X: np.ndarray, motion: Any, motion_cal: Any, grid: tuple[int, ...], dv: tuple[float, ...],
             matrix: tuple[int, ...], S0: Tensor, k_all: Tensor, acquired: Tensor, opt: ReconOptions,
@@ -451,7 +475,10 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
     # take the maps of the state nearest to their motion at the current theta) brings the image
     # from 0.089 to 0.055 against the motion-free one; refining the clock alone of a continuous
     # nod, the per-state maps bias the clock by 40 ms where one set (the dominant pose) does not.
-    mode = "states" if "cross_calibration" in cfg.refine else "dominant"
+    # But the clock alone of a scan whose motion is a few held poses (a step) needs them: with one
+    # set the clock ended 570 ms off (README, "The coil model of a clock-only refinement").
+    held = _held_pose_fraction(B, opt)
+    mode = "states" if "cross_calibration" in cfg.refine or held >= _HELD_POSES_MIN_FRACTION else "dominant"
     # The maps of the refinement's model: Walsh's from the motion-blurred calibration data, not
     # ESPIRiT's from the windows of one pose that the recons use (ReconOptions.pose_windows).
     # Measured on the validation case (README, "The maps of the refinement's model"): with
@@ -473,7 +500,8 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
                          out_of_range=cfg.out_of_range, source=str(cfg.tracking))
     # how the maps of the refinement's model were estimated (the final recon's are in "solver")
     model_maps = {**{k: first.stats["coil_maps"][k] for k in ("method", "calibration_readouts")
-                     if k in first.stats["coil_maps"]}, "coil_mode": first.stats["coil_mode"]}
+                     if k in first.stats["coil_maps"]}, "coil_mode": first.stats["coil_mode"],
+                  "readouts_at_held_poses": round(held, 4)}
     return res.cross_calibration, res.clock_offset_s, new, {**res.to_dict(), "model_maps": model_maps}
 
 
