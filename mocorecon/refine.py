@@ -140,6 +140,9 @@ _SCALE = np.array([0.01] + [math.radians(1.0)] * 3 + [1.0] * 3)
 #: A change of theta counts only if it moves at least 2 readouts by this fraction of a voxel (at
 #: 60 mm from the centre): the held-out test's floor, and a direction's (:func:`_held_out_reach`).
 _HELD_OUT_MOVED_VOXELS = 0.1
+#: The spacing (s) of the clocks over the bounds judged on the full grid beside the coarse scan's
+#: minima when the coarse grid cannot see the clock and no anchored scan is possible.
+_SPREAD_CANDIDATES_S = 0.1
 #: Coarse-scan residuals within this fraction of the lowest form a plateau of clock candidates.
 _PLATEAU = 1e-4
 #: CG iterations of x at each clock of the coarse grid's scan (warm-started from the same x).
@@ -1134,6 +1137,20 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             # at the scan's minimum between its points (measured: the clock 1.6 -> 0.02 ms off on
             # the validation case at 32^3, 12.7 -> 9.3 ms on the nod test's, whose steps barely move it)
             at = [scan_vertex(cs, v, i) for i in minima]
+            h_s = _SPREAD_CANDIDATES_S / _SCALE[0]
+            if clock_flat and scan_grid == "coarse":
+                # The coarse grid cannot see the clock and every readout moves with it (no
+                # anchored scan on the full grid): the coarse scan's minima can all lie in the
+                # wrong basin, so clocks spread over the bounds are judged on the full grid too.
+                # Measured (README, "A clock under continuous motion"): a smooth move and a 1 deg
+                # step, the clock 100 ms off, the coarse scan's minima at -100 to -180 ms, the full
+                # grid's minimum at +100 ms; the clock ended 200 ms off (now 1 ms).
+                n_s = math.floor(bounds[0] / h_s + 1e-9)
+                spread = [float(c) for c in h_s * np.arange(-n_s, n_s + 1)]
+            else:
+                spread = []
+            at_minima = list(at)
+            at = at + [c for c in spread if c not in at]
             at_theta = [torch.cat([theta.new_tensor([c]), theta[1:]]) for c in at]
             m_j = full.in_band(at_theta, train, inside_f[train])  # inside the box at every candidate
             judge = full.one_state(theta, train, m_j)
@@ -1147,12 +1164,36 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                     judge.fit(th, train, m_j, None, lam, 5)
                 if val < best[0]:
                     best = (val, c, x_f)
+            if best[1] in spread and best[1] not in at_minima:
+                # a spread clock won: a local scan around it on the full grid, every fit from
+                # that clock's x (the same start, so that they compare), steps of half and then a
+                # quarter of the spread's spacing, then the parabola's vertex
+                def local(c: float, p: _Problem = judge, th0: Tensor = theta, m: Tensor = m_j,
+                          xs: Tensor | None = best[2]) -> tuple[Tensor, float]:
+                    return p.fit(torch.cat([th0.new_tensor([c]), th0[1:]]), train, m, xs, lam, _SCAN_ITERATIONS)
+
+                c0 = best[1]
+                pts = {c0: local(c0)}
+                for h in (0.5 * h_s, 0.25 * h_s):
+                    for c in (c0 - h, c0 + h):
+                        if abs(c) <= bounds[0] + 1e-9 and c not in pts:
+                            pts[c] = local(c)
+                    c0 = min(pts, key=lambda q: pts[q][1])
+                cs_l = np.array(sorted(pts))
+                v_l = np.array([pts[float(q)][1] for q in cs_l])
+                i = int(np.argmin(v_l))
+                c = scan_vertex(cs_l, v_l, i)
+                x_c, v_c = pts[c] if c in pts else local(c)
+                at += [q for q in (*pts, c) if q not in at]
+                c_i = float(cs_l[i])
+                best = (v_c, c, x_c) if v_c <= float(v_l[i]) else (float(v_l[i]), c_i, pts[c_i][0])
             clock_search_judge = "anchored" if anchored_j is not None else "fit per candidate"
             x_full_start = best[2]
             theta = theta.clone()
             theta[0] = best[1]
             clock_search = {"best_correction_s": best[1] * _SCALE[0], "scan_grid": scan_grid,
                             "candidates_judged": clock_search_judge,
+                            "spread_candidates_s": [c * _SCALE[0] for c in spread],
                             "candidates_s": [c * _SCALE[0] for c in at],
                             "step_s": clock_search_step_s,
                             "scan_corrections_s": [float(c) * _SCALE[0] for c in cs],

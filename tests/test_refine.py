@@ -332,6 +332,30 @@ def test_a_clock_only_refinement_of_held_poses_models_the_coils_per_state(tmp_pa
     assert ref["accepted"]
 
 
+def test_a_clock_under_continuous_motion_is_found_on_the_full_grid(tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """A smooth move and then a 1 deg step (``moderate``), the clock 150 ms off: the coarse grid
+    cannot see the clock and every readout moves with it, and the coarse scan's minima all lie
+    near -130 ms (the wrong way). Clocks spread over the bounds, judged on the full grid, and a
+    local scan there bring it within 10 ms (before: 249 ms off). Whether it is used is the
+    held-out test's call (z 2.8 here: this small scan is kept)."""
+    data = tmp_path / "d"
+    simulate(data, matrix=(32, 32, 24), n_coils=4, seed=1, motion="moderate", max_rotation_deg=6.0,
+             max_translation_mm=5.0)
+    out = tmp_path / "o.nii.gz"
+    assert main(_recon(data, out, "--refine", "clock_offset", "--clock-offset", "12.35")) == 0  # truth: 12.5
+    capsys.readouterr()
+    ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
+    scan = ref["clock_search"]
+    assert scan["scan_grid"] == "coarse" and scan["candidates_judged"] == "fit per candidate"
+    assert len(scan["spread_candidates_s"]) == 11
+    c, v = np.array(scan["scan_corrections_s"]), np.array(scan["scan_residuals"])
+    assert c[v.argmin()] < 0  # the coarse scan's lowest clock: the wrong way (the truth: +150 ms)
+    assert ref["refined"]["clock_offset_s"] == pytest.approx(12.5, abs=0.01)
+    used = ref["refined"]["clock_offset_s"] if ref["accepted"] else 12.35
+    assert ref["clock_offset_used_s"] == pytest.approx(used)
+
+
 def test_refinement_finds_a_clock_the_coarse_grid_cannot_see(tmp_path: Path,
                                                               capsys: pytest.CaptureFixture[str]) -> None:
     """Three sudden moves whose 0.1 s ramps fall on readouts outside the coarse grid's central
