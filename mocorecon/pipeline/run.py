@@ -425,7 +425,7 @@ def _volume_label(key: tuple[int, ...], keys: list[tuple[int, ...]], s: int | No
 
 
 #: A clock-only refinement models the coils with one set of maps per motion state when at least
-#: this fraction of the readouts lie within the states' tolerance of their state's pose (the
+#: this fraction of the readouts lie near their state's pose (:func:`_held_pose_fraction`: the
 #: motion is a few held poses), else with one set (README, "The coil model of a clock-only
 #: refinement").
 _HELD_POSES_MIN_FRACTION = 0.98
@@ -435,8 +435,8 @@ _HELD_POSE_TOLERANCE = 0.25
 
 def _held_pose_fraction(B: Tensor, opt: ReconOptions) -> float:
     """The fraction of readouts whose logical-frame motion ``B`` (R, 4, 4) lies within
-    ``opt.state_tolerance_mm`` (feature distance at ``opt.state_radius_mm``) of the pose of
-    their motion state (:func:`~mocorecon.motion.states.motion_states`, at most
+    :data:`_HELD_POSE_TOLERANCE` times ``opt.state_tolerance_mm`` (feature distance in mm at
+    ``opt.state_radius_mm``) of the pose of their motion state (:func:`~mocorecon.motion.states.motion_states`, at most
     ``opt.max_states``): near 1 when the object holds a few poses (steps, sudden moves), lower
     under continuous motion (a nod, a drift)."""
     from ..motion.states import motion_states, pose_features
