@@ -53,7 +53,7 @@ phase; the NUFFT's derivative in its sample positions is
   inside the box); the clock candidates, those inside at every candidate; the held-out check,
   those inside both before and after. The grid cannot represent the others; clamped onto the
   box's edge instead, they pulled X's rotation 1.18 deg off on the validation case at 32^3
-  (now 0.36 deg, 4% of the samples left out; README, "The samples outside the grid").
+  (now 0.36 deg, 4% of the samples left out; docs/refinement.md, "The samples outside the grid").
 - **Solve box**: ``x`` lives on the bounding box of the maps' support (where the image can be
   non-zero; :mod:`mocorecon.operators.support`), as in the plain recon.
 - **Coil compression**: the data and the maps take one SVD coil transform keeping
@@ -102,7 +102,7 @@ phase; the NUFFT's derivative in its sample positions is
   step) on the samples inside 90% of the grid's box. Its result replaces the steps' only if it
   predicts the held-out readouts significantly better, each with the maps fitted at it
   (:func:`_paired_z`), and lies on no bound; the held-out check against the start follows as
-  above. Measured (README, "Maps estimated jointly"): X within 0.5 deg at 32^3, 48^3 and 64^3
+  above. Measured (docs/refinement.md, "Maps estimated jointly"): X within 0.5 deg at 32^3, 48^3 and 64^3
   (0.22 / 0.14 / 0.45; the 64^3 image then meets its target) and on 5 of 7 simulator seeds at
   32^3 (the steps alone: 2 of 7), at 13-23x the time of a plain recon.
 """
@@ -624,8 +624,8 @@ def _anchored_scan(prob: _Problem, theta: Tensor, rows: Tensor, mask: Tensor, cl
     residual`` (clock in scaled units) and that ``x`` (*box), or None when fewer than
     :data:`_ANCHOR_MIN_FRACTION` of ``rows`` are unmoved: under continuous motion every readout
     moves with the clock (measured on the outside data's slow drift: all of them, so ``x`` was
-    fitted to nothing, the scan ran to its bound and X followed, 5.5 deg off; README, "Data we
-    did not shape").
+    fitted to nothing, the scan ran to its bound and X followed, 5.5 deg off; docs/refinement.md,
+    "Data we did not shape").
 
     Variable projection (re-fitting ``x`` at every clock, as on the coarse grid) would cost a
     full-grid fit per clock. Held out of the fit, the clock-sensitive readouts cannot bias it
@@ -670,7 +670,7 @@ _MAP_SCALE_MM = 110.0
 #: The joint stage's settings: alternations of (maps fitted with x, exact steps), the rounds of
 #: the first fit and of each later one (the maps change little between alternations), CG
 #: iterations of x per fit round and per trial (each trial warm-started at the linear response
-#: of x to the step, :func:`_joint_steps`), steps per alternation. Measured (README, "Maps
+#: of x to the step, :func:`_joint_steps`), steps per alternation. Measured (docs/refinement.md, "Maps
 #: estimated jointly"): 12 iterations a trial from the response instead of 20 from the last x,
 #: forward differences for the Jacobian, the curvature and response once, and one round for the
 #: later fits took the joint stage 33 / 126 / 461 s -> 19 / 64 / 281 s at 32^3 / 48^3 / 64^3, X's
@@ -688,7 +688,7 @@ _MAP_TRIAL_ITERATIONS = 12
 _MAP_STEPS = 3
 _MAP_PRECONDITION = True
 #: The 90% box: the joint stage's samples lie within this fraction of the grid's k-space box on
-#: every axis (measured: the grid models a rotated sample near its edge poorly; README,
+#: every axis (measured: the grid models a rotated sample near its edge poorly; docs/refinement.md,
 #: "The grid's edge, the flat valley, and where the path stops").
 _MAP_BOX = 0.9
 
@@ -809,7 +809,7 @@ def _joint_steps(poly: _PolynomialMaps, theta: Tensor, x: Tensor, f: float, rows
     on three seeds at 32^3, with one of the two curvature solves); ``x`` re-fitted at every trial
     (:data:`_MAP_TRIAL_ITERATIONS` CG iterations) from its linear response to the step
     (:func:`_linear_response`: ``x`` follows theta, so a few iterations converge it); the step
-    doubled while the residual falls (up to 4x) or halved until it does. Measured (README): the
+    doubled while the residual falls (up to 4x) or halved until it does. Measured (docs/refinement.md): the
     shipped steps' 4 iterations a trial from the last ``x`` stop them short; these reach the
     minimum."""
     free = [i for i in range(7) if np.abs(sub[i]).max() > 0]
@@ -957,7 +957,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         Any of :data:`REFINABLE`: ``clock_offset`` and ``cross_calibration`` are the
         parameters; ``coil_maps`` (with either) also estimates the maps of the model jointly
         with the image after the steps above and refines again with them (slow: see the
-        README, "Maps estimated jointly").
+        docs/refinement.md, "Maps estimated jointly").
     coil_energy : float
         Fraction of the data's energy kept by the SVD coil compression of the refinement (1:
         none).
@@ -1032,7 +1032,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         inside = ((k_nom * dv).abs() <= math.pi * margin).all(-1) & valid
         # the samples inside the grid's box at the stage's start (measured on the validation
         # case at 32^3: clamping the others instead, X ended 1.18 deg off, and 0.36 deg off
-        # with them left out; README, "The samples outside the grid")
+        # with them left out; docs/refinement.md, "The samples outside the grid")
         m_tr = prob.in_band([theta], train, inside[train])
         x_tr = prob.solve_x(theta, train, m_tr, x_full_start if factor == 1 else None, lam,
                             8 if factor == 1 and x_full_start is not None else 15)
@@ -1142,7 +1142,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 # The coarse grid cannot see the clock and every readout moves with it (no
                 # anchored scan on the full grid): the coarse scan's minima can all lie in the
                 # wrong basin, so clocks spread over the bounds are judged on the full grid too.
-                # Measured (README, "A clock under continuous motion"): a smooth move and a 1 deg
+                # Measured (docs/refinement.md, "A clock under continuous motion"): a smooth move and a 1 deg
                 # step, the clock 100 ms off, the coarse scan's minima at -100 to -180 ms, the full
                 # grid's minimum at +100 ms; the clock ended 200 ms off (now 1 ms).
                 n_s = math.floor(bounds[0] / h_s + 1e-9)
@@ -1244,7 +1244,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         # (_Problem.reduced_curvature): measured on the validation case, exact variable-projection
         # Gauss-Newton steps reach the residual's minimum in 4 steps, and on the 32^3 and 48^3
         # grids that minimum is 3.5-4.6 deg from the true X (model error: on data made by this
-        # model they end 0.18 deg off); these shorter steps stop about 1 deg off (README,
+        # model they end 0.18 deg off); these shorter steps stop about 1 deg off (docs/refinement.md,
         # "Where the bias comes from"). Gauss-Newton from the prediction's Jacobian (BFGS corrects
         # it anyway): measured, with forward differences of the prediction, 3.5x faster than the
         # Hessian from differences of the gradient, and X 0.01-0.1 deg nearer the truth; the
@@ -1302,7 +1302,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     joint: dict[str, Any] = {}
     if "coil_maps" in refine and x_full is not None and basis is not None and basis.shape[1] > 0:
         # The maps estimated jointly with x and re-posed as theta moves, alternating with exact
-        # steps, on the samples inside 90% of the grid's box (README, "Maps estimated jointly").
+        # steps, on the samples inside 90% of the grid's box (docs/refinement.md, "Maps estimated jointly").
         inside_j = ((k_nom * dv_full).abs() <= math.pi * _MAP_BOX).all(-1) & valid
         m_j = full.in_band([theta], train, inside_j[train])
         poly = _PolynomialMaps(full, theta, train)
@@ -1374,7 +1374,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     # the training readouts lowers the held-out residual by chance about as often as it raises it.
     # Two sets of readouts, either may pass: those whose motion the change moves (by a tenth of a
     # voxel: a clock fix moves only those near the moves), and every one (the image fitted at a
-    # better theta predicts the unmoved ones better too). Measured (README, "The held-out test
+    # better theta predicts the unmoved ones better too). Measured (docs/refinement.md, "The held-out test
     # over every held-out readout"): a clock fix on the outside data moves 11 of 1280 readouts,
     # one of them held out, so the first set could not judge it (the calibration was kept, the
     # image 0.0609 against 0.0568 with it); over all 128, z = 4.2. On the 24x24x16 case whose

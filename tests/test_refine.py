@@ -286,10 +286,11 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     side = json.loads((tmp_path / "o.json").read_text())
     ref = side["refinement"]
     assert {"accepted", "initial", "refined", "delta", "identifiable", "residual", "timings_s"} <= set(ref)
-    # the model's maps: estimated (never the windows of one pose; README, "The maps of the refinement's model")
+    # the model's maps: estimated (never the windows of one pose; docs/refinement.md, "The maps of
+    # the refinement's model")
     assert ref["model_maps"]["method"] in ("walsh", "espirit")
     assert ref["model_maps"].get("calibration_readouts") != "all, in windows of one pose"
-    # a continuous nod: one set of maps (README, "The coil model of a clock-only refinement")
+    # a continuous nod: one set of maps (docs/refinement.md, "The coil model of a clock-only refinement")
     assert ref["model_maps"]["coil_mode"] == "dominant" and ref["model_maps"]["readouts_at_held_poses"] < 0.98
     assert ref["initial"]["clock_offset_s"] == pytest.approx(12.44)
     assert {"held_out_before", "held_out_after", "held_out_z", "reason"} <= set(ref["residual"])

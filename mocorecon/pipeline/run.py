@@ -426,7 +426,7 @@ def _volume_label(key: tuple[int, ...], keys: list[tuple[int, ...]], s: int | No
 
 #: A clock-only refinement models the coils with one set of maps per motion state when at least
 #: this fraction of the readouts lie near their state's pose (:func:`_held_pose_fraction`: the
-#: motion is a few held poses), else with one set (README, "The coil model of a clock-only
+#: motion is a few held poses), else with one set (docs/refinement.md, "The coil model of a clock-only
 #: refinement").
 _HELD_POSES_MIN_FRACTION = 0.98
 #: ... within this fraction of the states' tolerance (0.5 mm of the default 2 mm).
@@ -470,18 +470,19 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
             (cal[0], cal[1], patient_to_logical_motion(S0, motion_cal.patient[cal[2]]))
     others = np.nonzero(~(counters == counters[0]).all(axis=1))[0]
     fallback = _central_samples(kspace, k_all, others, acquired, dv, matrix, cfg.calibration_size)
-    # The coil model of the refinement's forward model. Measured (README, "Calibration
-    # refinement"): refining X after sudden moves, one set of maps per motion state (the readouts
-    # take the maps of the state nearest to their motion at the current theta) brings the image
-    # from 0.089 to 0.055 against the motion-free one; refining the clock alone of a continuous
-    # nod, the per-state maps bias the clock by 40 ms where one set (the dominant pose) does not.
+    # The coil model of the refinement's forward model. Measured (docs/refinement.md, the
+    # paragraph before "The coil model of a clock-only refinement"): refining X after sudden
+    # moves, one set of maps per motion state (the readouts take the maps of the state nearest
+    # to their motion at the current theta) brings the image from 0.089 to 0.055 against the
+    # motion-free one; refining the clock alone of a continuous nod, the per-state maps bias the
+    # clock by 40 ms where one set (the dominant pose) does not.
     # But the clock alone of a scan whose motion is a few held poses (a step) needs them: with one
-    # set the clock ended 570 ms off (README, "The coil model of a clock-only refinement").
+    # set the clock ended 570 ms off (docs/refinement.md, "The coil model of a clock-only refinement").
     held = _held_pose_fraction(B, opt)
     mode = "states" if "cross_calibration" in cfg.refine or held >= _HELD_POSES_MIN_FRACTION else "dominant"
     # The maps of the refinement's model: Walsh's from the motion-blurred calibration data, not
     # ESPIRiT's from the windows of one pose that the recons use (ReconOptions.pose_windows).
-    # Measured on the validation case (README, "The maps of the refinement's model"): with
+    # Measured on the validation case (docs/refinement.md, "The maps of the refinement's model"): with
     # those, X ended 1.70 / 1.43 deg off at 32^3 / 48^3 instead of 0.36 / 0.34, and the 48^3
     # image missed its target (1.03).
     first = reconstruct_samples(torch.from_numpy(np.ascontiguousarray(kspace[rows])), k_all[rows], matrix=grid,
