@@ -315,18 +315,25 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     assert np.allclose(np.loadtxt(xr), np.loadtxt(data / "xcal.txt"), atol=1e-9)
 
 
+def _clock_only_refinement(tmp_path: Path, capsys: pytest.CaptureFixture[str], motion: str,
+                           clock_offset_s: float) -> dict[str, Any]:
+    """The sidecar's ``refinement`` of a clock-only refinement of a 32x32x24 scan (4 coils, seed
+    1, ``motion`` up to 6 deg / 5 mm; the true clock offset 12.5 s) given ``clock_offset_s``."""
+    data = tmp_path / "d"
+    simulate(data, matrix=(32, 32, 24), n_coils=4, seed=1, motion=motion, max_rotation_deg=6.0,
+             max_translation_mm=5.0)
+    out = tmp_path / "o.nii.gz"
+    assert main(_recon(data, out, "--refine", "clock_offset", "--clock-offset", str(clock_offset_s))) == 0
+    capsys.readouterr()
+    return json.loads((tmp_path / "o.json").read_text())["refinement"]
+
+
 def test_a_clock_only_refinement_of_held_poses_models_the_coils_per_state(tmp_path: Path,
                                                                           capsys: pytest.CaptureFixture[str]) -> None:
     """One instantaneous step at mid-scan (6 deg / 5 mm; the object holds two poses): the clock
     alone, 100 ms off, comes back within 10 ms with one set of maps per motion state. Measured:
     with one set (the dominant pose's, right for a continuous nod) the clock ended 570 ms off."""
-    data = tmp_path / "d"
-    simulate(data, matrix=(32, 32, 24), n_coils=4, seed=1, motion="step", max_rotation_deg=6.0,
-             max_translation_mm=5.0)
-    out = tmp_path / "o.nii.gz"
-    assert main(_recon(data, out, "--refine", "clock_offset", "--clock-offset", "12.4")) == 0  # truth: 12.5
-    capsys.readouterr()
-    ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
+    ref = _clock_only_refinement(tmp_path, capsys, "step", 12.4)  # truth: 12.5
     assert ref["model_maps"]["readouts_at_held_poses"] >= 0.98
     assert ref["model_maps"]["coil_mode"] == "states"
     assert ref["refined"]["clock_offset_s"] == pytest.approx(12.5, abs=0.01)
@@ -340,13 +347,7 @@ def test_a_clock_under_continuous_motion_is_found_on_the_full_grid(tmp_path: Pat
     near -130 ms (the wrong way). Clocks spread over the bounds, judged on the full grid, and a
     local scan there bring it within 10 ms (before: 249 ms off). Whether it is used is the
     held-out test's call (z 2.8 here: this small scan is kept)."""
-    data = tmp_path / "d"
-    simulate(data, matrix=(32, 32, 24), n_coils=4, seed=1, motion="moderate", max_rotation_deg=6.0,
-             max_translation_mm=5.0)
-    out = tmp_path / "o.nii.gz"
-    assert main(_recon(data, out, "--refine", "clock_offset", "--clock-offset", "12.35")) == 0  # truth: 12.5
-    capsys.readouterr()
-    ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
+    ref = _clock_only_refinement(tmp_path, capsys, "moderate", 12.35)  # truth: 12.5
     scan = ref["clock_search"]
     assert scan["scan_grid"] == "coarse" and scan["candidates_judged"] == "fit per candidate"
     assert len(scan["spread_candidates_s"]) == 11
@@ -692,6 +693,18 @@ def test_preconditioned_fit_converges_to_the_same_solution() -> None:
         assert r == pytest.approx(float(np.linalg.norm(E @ exact - yv) ** 2 / np.linalg.norm(yv) ** 2), rel=1e-3)
 
 
+def _held_out_case(seed: int) -> tuple[Any, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A small two-state problem with data for the held-out test: (problem, theta0, theta,
+    training rows, held-out rows (every 10th), sample mask (95% of the samples))."""
+    gen = torch.Generator().manual_seed(seed)
+    prob = _two_state_problem(gen, 0.4, 0.5, data=True)
+    theta0 = torch.zeros(7, dtype=torch.float64)
+    theta = torch.tensor([0.0, 0.5, -0.3, 0.2, 0.4, 0.0, -0.3], dtype=torch.float64)
+    rows = torch.arange(_SMALL_R)
+    mask = torch.rand(_SMALL_R, _SMALL_N[0], generator=gen) > 0.05
+    return prob, theta0, theta, rows[rows % 10 != 5], rows[rows % 10 == 5], mask
+
+
 def test_held_out_fits_stop_at_the_tolerance(monkeypatch: pytest.MonkeyPatch) -> None:
     """The held-out test's two fits run CG until its relative residual is below
     ``_HELD_OUT_TOLERANCE`` (each converged as far as the other, whatever the sampling), not for
@@ -708,16 +721,9 @@ def test_held_out_fits_stop_at_the_tolerance(monkeypatch: pytest.MonkeyPatch) ->
         return out
 
     monkeypatch.setattr(MR, "cg", recording_cg)
-    gen = torch.Generator().manual_seed(23)
-    prob = _two_state_problem(gen, 0.4, 0.5, data=True)
+    prob, theta0, theta, train, hold, mask = _held_out_case(23)
     prob.maps = torch.full_like(prob.maps, 1 / math.sqrt(2)) * torch.exp(
         1j * torch.linspace(0, 1, prob.maps.shape[-1], dtype=torch.float64))  # smooth, unit norm
-    R, S = _SMALL_R, _SMALL_N[0]
-    theta0 = torch.zeros(7, dtype=torch.float64)
-    theta = torch.tensor([0.0, 0.5, -0.3, 0.2, 0.4, 0.0, -0.3], dtype=torch.float64)
-    rows = torch.arange(R)
-    hold, train = rows[rows % 10 == 5], rows[rows % 10 != 5]
-    mask = torch.rand(R, S, generator=gen) > 0.05
     MR._paired_z(prob, theta0, prob, theta, train, mask[train], hold, mask[hold], 0.1)
     assert len(runs) == 2
     for its, rel in runs:
@@ -743,14 +749,7 @@ def test_held_out_statistics_over_two_sets_come_from_one_pair_of_fits(monkeypatc
         return real_cg(*args, **kwargs)
 
     monkeypatch.setattr(MR, "cg", counting_cg)
-    gen = torch.Generator().manual_seed(5)
-    prob = _two_state_problem(gen, 0.4, 0.5, data=True)
-    R, S = _SMALL_R, _SMALL_N[0]
-    theta0 = torch.zeros(7, dtype=torch.float64)
-    theta = torch.tensor([0.0, 0.5, -0.3, 0.2, 0.4, 0.0, -0.3], dtype=torch.float64)
-    rows = torch.arange(R)
-    hold, train = rows[rows % 10 == 5], rows[rows % 10 != 5]
-    mask = torch.rand(R, S, generator=gen) > 0.05
+    prob, theta0, theta, train, hold, mask = _held_out_case(5)
     some = np.arange(len(hold)) % 2 == 0
     before, after, ((z_some, n_some), (z_all, n_all)) = MR._paired_zs(
         prob, theta0, prob, theta, train, mask[train], hold, mask[hold], 0.1, [some, None])
