@@ -82,8 +82,7 @@ phase; the NUFFT's derivative in its sample positions is
   held-out readout's residuals (mean over its standard error, ``z > held_out_z = 3``), over
   the held-out readouts whose motion the change moves by a tenth of a voxel (a clock fix moves
   only those near the moves) or over every one (the image fitted at a better theta predicts
-  the unmoved ones better too): either set may pass; and only if the change moves at least 2
-  readouts (any) by a tenth of a voxel (else it is below what the image resolves), each with
+  the unmoved ones better too): either set may pass (the first needs 2 readouts), each with
   ``x`` fitted by CG to a relative
   residual of :data:`_HELD_OUT_TOLERANCE` (at most :data:`_HELD_OUT_ITERATIONS`). Bounds:
   +-5 deg and +-5 mm on ``dX``, +-0.5 s on the clock. A refined X with any parameter within
@@ -137,8 +136,8 @@ __all__ = ["RefinementResult", "clock_candidates", "refine_calibration", "REFINA
 
 #: theta's scaling: one unit is 10 ms, 1 deg or 1 mm.
 _SCALE = np.array([0.01] + [math.radians(1.0)] * 3 + [1.0] * 3)
-#: A change of theta counts only if it moves at least 2 readouts by this fraction of a voxel (at
-#: 60 mm from the centre): the held-out test's floor, and a direction's (:func:`_held_out_reach`).
+#: The held-out test's set of moved readouts: those a change of theta moves by at least this
+#: fraction of a voxel (at 60 mm from the centre); also a direction's reach (:func:`_held_out_reach`).
 _HELD_OUT_MOVED_VOXELS = 0.1
 #: The spacing (s) of the clocks over the bounds judged on the full grid beside the coarse scan's
 #: minima when the coarse grid cannot see the clock and no anchored scan is possible.
@@ -1388,10 +1387,13 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     n_moved = int(moved_rows.sum())
     before, after, ((z_moved, n_tested_moved), (z_all, n_tested)) = _paired_zs(
         full, theta0, full, theta, train, m_tr, hold, m_ho, lam, [moved_rows[hold.numpy()], None])
+    # (the set of moved readouts needs 2 of them to have a scatter, else its z is 0; the set of
+    # all of them can judge a change that moves none by a tenth of a voxel: measured, X 3 deg /
+    # 3 mm off alone on the validation motion, seed 3, whose fix moves no readout that far)
     z = max(z_moved, z_all)
     lap("held_out_s")
     changed = bool((theta != theta0).any())
-    accepted = changed and n_moved >= 2 and after < before * (1 - 1e-3) and z > held_out_z
+    accepted = changed and after < before * (1 - 1e-3) and z > held_out_z
     th = (theta * torch.as_tensor(_SCALE)).numpy()
     X_ref = (_rigid(torch.as_tensor(th)) @ X0).numpy()
     clock_ref = float(clock_offset_s + th[0])
@@ -1421,9 +1423,6 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                              f"held-out readouts the change moves, {z_all:.1f} over all {n_tested})" if accepted else
                              "no change left to test" if not changed and at_bound else
                              "no identifiable direction" if not changed else
-                             # too few readouts to test: the change is below what the image resolves
-                             f"rejected: the refinement moves {n_moved} readout(s) by a tenth of a voxel or "
-                             "more (at least 2 needed for the test); the calibration is kept" if n_moved < 2 else
                              "rejected: held-out residual not significantly lower "
                              f"(z = {z_moved:.1f} over the {n_tested_moved} held-out readouts the change moves, "
                              f"{z_all:.1f} over all {n_tested}; "

@@ -295,8 +295,11 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     assert ref["initial"]["clock_offset_s"] == pytest.approx(12.44)
     assert {"held_out_before", "held_out_after", "held_out_z", "reason"} <= set(ref["residual"])
     res = ref["residual"]
-    if res["readouts_moved"] < 2:  # a slow nod: 60 ms moves no readout by a tenth of a voxel
-        assert not ref["accepted"] and "readout(s) by a tenth of a voxel" in res["reason"]
+    # the decision names both held-out tests (a slow nod: 60 ms moves no readout by a tenth of a
+    # voxel, so the set of moved readouts is empty and the set of all 29 decides)
+    assert res["readouts_moved"] < 2 and res["held_out_readouts_moved"] == 0 and res["held_out_z_moved"] == 0.0
+    assert f"{res['held_out_z_all']:.1f} over all {res['held_out_readouts_tested']}" in res["reason"]
+    assert ref["accepted"] == (res["held_out_z_all"] > 3 and res["held_out_after"] < res["held_out_before"])
     assert len(ref["identifiable"]) == 1  # the clock
     # with x free (re-solved for every clock) the clock is less certain than at fixed x
     assert ref["identifiable"][0]["std_projected_units"] > ref["identifiable"][0]["std_units"]
