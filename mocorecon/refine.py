@@ -541,6 +541,21 @@ def _lowest_minima(v: np.ndarray, count: int) -> list[int]:
     return sorted(minima, key=lambda i: v[i])[:count]
 
 
+def _scan_around(found: dict[float, float], evaluate: Callable[[float], float], offsets: tuple[float, ...],
+                 bound: float, count: int, snap: Callable[[float], float] = float) -> None:
+    """Refine a 1-D scan in place: for each offset of ``offsets`` in turn, ``evaluate`` the clocks
+    that offset either side of each of the ``count`` lowest local minima of ``found`` (clock ->
+    residual; scaled units), snapped by ``snap``, within ``+-bound`` and not yet scanned."""
+    for h in offsets:
+        cs = np.array(sorted(found))
+        v = np.array([found[float(c)] for c in cs])
+        for i in _lowest_minima(v, count):
+            for c in (cs[i] - h, cs[i] + h):
+                c = snap(float(c))
+                if abs(c) <= bound + 1e-9 and c not in found:
+                    found[c] = evaluate(c)
+
+
 def scan_vertex(c: np.ndarray, v: np.ndarray, i: int) -> float:
     """The minimum of the scan between its points: the vertex of the parabola through point
     ``i`` (a local minimum of the residuals ``v`` at clocks ``c``, increasing) and its two
@@ -1117,13 +1132,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             # search 13.5 -> 11.5 s at 64^3); the coarse grid's valley around the true clock is
             # about 200 ms wide
             found: dict[float, float] = {c: scan(c) for c in c4}
-            for h in (2 * step_u, step_u):  # the neighbours' offset
-                c_found, v_found = curve(found)
-                for i in _lowest_minima(v_found, 3):
-                    for c in (c_found[i] - h, c_found[i] + h):
-                        c = on_grid(c)
-                        if abs(c) <= bounds[0] + 1e-9 and c not in found:
-                            found[c] = scan(c)
+            _scan_around(found, scan, (2 * step_u, step_u), float(bounds[0]), 3, on_grid)
             cs, v = curve(found)
             minima = clock_candidates(v)
             # (a fit per candidate: 5 CG iterations from zero; measured, the same ranking as after 12;
@@ -1167,25 +1176,23 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 # a spread clock won: a local scan around it on the full grid, every fit from
                 # that clock's x (the same start, so that they compare), steps of half and then a
                 # quarter of the spread's spacing, then the parabola's vertex
-                def local(c: float, p: _Problem = judge, th0: Tensor = theta, m: Tensor = m_j,
-                          xs: Tensor | None = best[2]) -> tuple[Tensor, float]:
-                    return p.fit(torch.cat([th0.new_tensor([c]), th0[1:]]), train, m, xs, lam, _SCAN_ITERATIONS)
+                x_at: dict[float, Tensor] = {}
 
-                c0 = best[1]
-                pts = {c0: local(c0)}
-                for h in (0.5 * h_s, 0.25 * h_s):
-                    for c in (c0 - h, c0 + h):
-                        if abs(c) <= bounds[0] + 1e-9 and c not in pts:
-                            pts[c] = local(c)
-                    c0 = min(pts, key=lambda q: pts[q][1])
-                cs_l = np.array(sorted(pts))
-                v_l = np.array([pts[float(q)][1] for q in cs_l])
+                def local(c: float, p: _Problem = judge, th0: Tensor = theta, m: Tensor = m_j,
+                          xs: Tensor | None = best[2], store: dict[float, Tensor] = x_at) -> float:
+                    store[c], val = p.fit(torch.cat([th0.new_tensor([c]), th0[1:]]), train, m, xs, lam,
+                                         _SCAN_ITERATIONS)
+                    return val
+
+                pts = {best[1]: local(best[1])}
+                _scan_around(pts, local, (0.5 * h_s, 0.25 * h_s), float(bounds[0]), 1)
+                cs_l, v_l = curve(pts)
                 i = int(np.argmin(v_l))
                 c = scan_vertex(cs_l, v_l, i)
-                x_c, v_c = pts[c] if c in pts else local(c)
+                v_c = pts[c] if c in pts else local(c)
                 at += [q for q in (*pts, c) if q not in at]
                 c_i = float(cs_l[i])
-                best = (v_c, c, x_c) if v_c <= float(v_l[i]) else (float(v_l[i]), c_i, pts[c_i][0])
+                best = (v_c, c, x_at[c]) if v_c <= float(v_l[i]) else (float(v_l[i]), c_i, x_at[c_i])
             clock_search_judge = "anchored" if anchored_j is not None else "fit per candidate"
             x_full_start = best[2]
             theta = theta.clone()

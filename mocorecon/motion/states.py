@@ -39,6 +39,9 @@ class MotionStates:
         Readouts per state.
     spread_mm : float
         Largest feature distance between a readout and its state's representative, mm.
+    distance_mm : Tensor (R,)
+        Feature distance of every readout from its state's representative, mm (its maximum is
+        ``spread_mm``).
     """
 
     index: Tensor
@@ -46,6 +49,7 @@ class MotionStates:
     representative: Tensor
     counts: Tensor
     spread_mm: float
+    distance_mm: Tensor
 
 
 def pose_features(B: Tensor, radius_mm: float) -> Tensor:
@@ -156,16 +160,17 @@ def motion_states(motion: Tensor, *, max_states: int = 4, tolerance_mm: float = 
     best = None
     for k in ks:
         idx, rep = _kmeans(f, k, iterations, tolerance_mm)
-        spread = float(torch.linalg.vector_norm(f - f[rep][idx], dim=1).max())
-        best = (idx, rep, spread)
-        if spread <= tolerance_mm:
+        dist = torch.linalg.vector_norm(f - f[rep][idx], dim=1)
+        best = (idx, rep, dist)
+        if float(dist.max()) <= tolerance_mm:
             break
     assert best is not None
-    idx, rep, spread = best
+    idx, rep, dist = best
     used, idx = torch.unique(idx, return_inverse=True)
     rep = rep[used]
     counts = torch.bincount(idx, minlength=rep.numel())
-    return MotionStates(index=idx, motion=motion[rep], representative=rep, counts=counts, spread_mm=spread)
+    return MotionStates(index=idx, motion=motion[rep], representative=rep, counts=counts,
+                        spread_mm=float(dist.max()), distance_mm=dist)
 
 
 def medoid_readout(features: Tensor, iterations: int = 100) -> int:

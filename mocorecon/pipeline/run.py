@@ -439,13 +439,11 @@ def _held_pose_fraction(B: Tensor, opt: ReconOptions) -> float:
     ``opt.state_radius_mm``) of the pose of their motion state (:func:`~mocorecon.motion.states.motion_states`, at most
     ``opt.max_states``): near 1 when the object holds a few poses (steps, sudden moves), lower
     under continuous motion (a nod, a drift)."""
-    from ..motion.states import motion_states, pose_features
+    from ..motion.states import motion_states
 
     st = motion_states(B, max_states=opt.max_states, tolerance_mm=opt.state_tolerance_mm,
                        radius_mm=opt.state_radius_mm)
-    f = pose_features(B.to(torch.float64), opt.state_radius_mm)
-    dist = torch.linalg.vector_norm(f - f[st.representative][st.index], dim=1)
-    return float((dist <= _HELD_POSE_TOLERANCE * opt.state_tolerance_mm).double().mean())
+    return float((st.distance_mm <= _HELD_POSE_TOLERANCE * opt.state_tolerance_mm).double().mean())
 
 
 def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarray | None, log_data: Any,
