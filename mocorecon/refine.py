@@ -22,7 +22,9 @@ phase; the NUFFT's derivative in its sample positions is
   bumps of that width), so the clock is first scanned over its bounds on the coarse grid (in
   80 ms steps, then 40 ms and 20 ms ones beside the three best local minima so far: measured,
   the same candidates as 20 ms steps throughout, in half the time) and its three best local minima,
-  plus up to 5 points of a plateau the coarse grid cannot resolve (:func:`clock_candidates`),
+  plus up to 5 points of a plateau the coarse grid cannot resolve (:func:`clock_candidates`; where
+  the flat run around the scan's lowest point spans more than a step, :func:`plateau_span`, every
+  step across it, and the coarse steps then hold the clock),
   judged on the full grid (each at the scan's parabolic minimum beside it, with the dominant
   state's maps for every readout: ``x`` fitted once to the readouts that no candidate moves, then
   each candidate's residual of the others at that ``x``, :func:`_anchored_scan`; under continuous
@@ -132,7 +134,7 @@ from .operators.support import box_of_maps
 from .options import REFINABLE
 from .solvers.cg import cg
 
-__all__ = ["RefinementResult", "clock_candidates", "refine_calibration", "REFINABLE"]
+__all__ = ["RefinementResult", "clock_candidates", "plateau_span", "refine_calibration", "REFINABLE"]
 
 #: theta's scaling: one unit is 10 ms, 1 deg or 1 mm.
 _SCALE = np.array([0.01] + [math.radians(1.0)] * 3 + [1.0] * 3)
@@ -142,8 +144,13 @@ _HELD_OUT_MOVED_VOXELS = 0.1
 #: The spacing (s) of the clocks over the bounds judged on the full grid beside the coarse scan's
 #: minima when the coarse grid cannot see the clock and no anchored scan is possible.
 _SPREAD_CANDIDATES_S = 0.1
-#: Coarse-scan residuals within this fraction of the lowest form a plateau of clock candidates.
-_PLATEAU = 1e-4
+#: Coarse-scan residuals within this fraction of the scan's range (highest minus lowest) above
+#: its lowest form a plateau of clock candidates (:func:`clock_candidates`, :func:`plateau_span`).
+#: Measured (docs/refinement.md, "The clock's plateau on the coarse grid"): at 32^3 the coarse
+#: scan is flat to 0.04% of its range from -200 to -80 ms for a true -100 ms, and on a
+#: 40x32x24 scan to 0.06% from -200 to -100 ms; the next points lie 1.2% and 0.13% above. A
+#: smooth minimum (a continuous nod's) stays within 0.1% over one step of the scan at most.
+_PLATEAU = 1e-3
 #: CG iterations of x at each clock of the coarse grid's scan (warm-started from the same x).
 _SCAN_ITERATIONS = 6
 #: CG iterations of x at a trial theta of the line search (warm-started from the last x).
@@ -571,17 +578,36 @@ def scan_vertex(c: np.ndarray, v: np.ndarray, i: int) -> float:
     return float(np.clip(x1 - 0.5 * num / den, x0, x2))
 
 
+def _plateau_level(v: np.ndarray, fraction: float = _PLATEAU) -> float:
+    """The highest residual of the scan's plateau: ``fraction`` of the range above the lowest."""
+    return float(v.min() + fraction * (v.max() - v.min()))
+
+
 def clock_candidates(values: np.ndarray, best: int = 3, plateau: int = 5) -> list[int]:
     """Indices of the clock-scan values (residuals at increasing clocks) to judge on the full
     grid: the ``best`` lowest local minima, then up to ``plateau`` evenly spaced points of the
-    values within :data:`_PLATEAU` of the lowest. Such a plateau holds clocks the coarse grid
-    cannot tell apart: the readouts acquired during the moves lie outside its central k-space
-    (measured at 48^3: one value from -240 to -60 ms for a true -100 ms)."""
+    values within :data:`_PLATEAU` of the scan's range above the lowest. Such a plateau holds
+    clocks the coarse grid cannot tell apart: the readouts acquired during the moves lie outside
+    its central k-space (measured at 48^3: one value from -240 to -60 ms for a true -100 ms)."""
     v = np.asarray(values, dtype=np.float64)
     out = _lowest_minima(v, best)
-    flat = np.nonzero(v <= v.min() * (1 + _PLATEAU))[0]
+    flat = np.nonzero(v <= _plateau_level(v))[0]
     picks = flat[np.unique(np.linspace(0, len(flat) - 1, min(len(flat), plateau)).round().astype(int))]
     return out + [int(i) for i in picks if int(i) not in out]
+
+
+def plateau_span(values: np.ndarray, fraction: float = _PLATEAU) -> tuple[int, int]:
+    """First and last index (inclusive) of the run of clock-scan values (residuals at increasing
+    clocks) around the lowest that stay on its plateau (within :data:`_PLATEAU` of the scan's
+    range above the lowest): the clocks the coarse grid cannot tell from its minimum."""
+    v = np.asarray(values, dtype=np.float64)
+    level = _plateau_level(v, fraction)
+    lo = hi = int(np.argmin(v))
+    while lo > 0 and v[lo - 1] <= level:
+        lo -= 1
+    while hi < len(v) - 1 and v[hi + 1] <= level:
+        hi += 1
+    return lo, hi
 
 
 def _displacement_mm(B: Tensor, B_ref: Tensor) -> Tensor:
@@ -1092,6 +1118,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         clock_in_basis = basis.shape[1] > 0 and bool(abs(basis[0]).max() > 0.5)
         # (at least 2 training readouts moved by a tenth of a voxel: the held-out test's rule)
         clock_flat = False
+        clock_held_coarse = False  # the clock held in the coarse steps (the coarse grid cannot resolve it)
         if stage == 0 and "clock_offset" in refine and not clock_in_basis:
             scan_clocks = np.arange(-bounds[0], bounds[0] + 1e-9, 2 * clock_search_step_s / _SCALE[0])
             reach_mm = _clock_displacement_mm(full, theta, train, scan_clocks)
@@ -1159,14 +1186,34 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 spread = []
             at_minima = list(at)
             at = at + [c for c in spread if c not in at]
+            # The plateau around the scan's lowest point: the clocks the coarse grid cannot tell
+            # apart, judged on the full grid at every step of the scan across it when the judge is
+            # anchored (one prediction each; the coarse scan skips some of them). Measured
+            # (docs/refinement.md, "The clock's plateau on the coarse grid"): on a 40x32x24 scan
+            # the coarse values from -200 to -100 ms lay within 0.06% of the scan's range, the
+            # candidates within 1e-4 of the lowest value were -195 and -150 ms, and the clock
+            # ended 23 ms off (true -100).
+            p_lo, p_hi = plateau_span(v)
+            wide = bool(cs[p_hi] - cs[p_lo] >= 2 * step_u - 1e-9)  # more than one step: not resolved
+            span = [on_grid(float(c)) for c in np.arange(cs[p_lo], cs[p_hi] + 1e-9, step_u)] if wide else []
+            at_span = at + [c for c in span if c not in at]
+
+            def judged(cands: list[float], th0: Tensor = theta) -> tuple[Tensor, _Problem, Any]:
+                ths = [torch.cat([th0.new_tensor([c]), th0[1:]]) for c in cands]
+                m = full.in_band(ths, train, inside_f[train])  # inside the box at every candidate
+                p = full.one_state(th0, train, m)
+                # anchored: x fitted once to the readouts no candidate moves, then each candidate's
+                # residual of the others at that x (measured: the same choice as a fit per candidate
+                # at 32^3 (4 seeds), 48^3 and 64^3; the clock search 17.7 -> 12.4 s at 64^3, 6
+                # candidates); under continuous motion (too few readouts unmoved) a fit per candidate
+                return m, p, _anchored_scan(p, th0, train, m, np.array(cands), lam, dv_full)
+
+            m_j, judge, anchored_j = judged(at_span) if len(at_span) > len(at) else judged(at)
+            if anchored_j is not None:
+                at = at_span
+            elif len(at_span) > len(at):
+                m_j, judge, anchored_j = judged(at)
             at_theta = [torch.cat([theta.new_tensor([c]), theta[1:]]) for c in at]
-            m_j = full.in_band(at_theta, train, inside_f[train])  # inside the box at every candidate
-            judge = full.one_state(theta, train, m_j)
-            # anchored: x fitted once to the readouts no candidate moves, then each candidate's
-            # residual of the others at that x (measured: the same choice as a fit per candidate at
-            # 32^3 (4 seeds), 48^3 and 64^3; the clock search 17.7 -> 12.4 s at 64^3, 6 candidates);
-            # under continuous motion (too few readouts unmoved) a fit per candidate
-            anchored_j = _anchored_scan(judge, theta, train, m_j, np.array(at), lam, dv_full)
             for c, th in zip(at, at_theta):
                 x_f, val = (anchored_j[1], anchored_j[0](c)) if anchored_j is not None else \
                     judge.fit(th, train, m_j, None, lam, 5)
@@ -1197,8 +1244,15 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             x_full_start = best[2]
             theta = theta.clone()
             theta[0] = best[1]
+            # A plateau wider than the scan's step around the choice: the coarse grid cannot resolve
+            # the clock there, so its steps hold it (the full grid's steps refine it). Measured
+            # (docs/refinement.md, "The clock's plateau on the coarse grid"): on the 40x32x24 scan,
+            # the full grid chose -100 ms (true -100) and the coarse steps took it to -210 ms.
+            clock_held_coarse = wide and bool(cs[p_lo] - step_u - 1e-9 <= best[1] <= cs[p_hi] + step_u + 1e-9)
             clock_search = {"best_correction_s": best[1] * _SCALE[0], "scan_grid": scan_grid,
                             "candidates_judged": clock_search_judge,
+                            "plateau_s": [float(cs[p_lo]) * _SCALE[0], float(cs[p_hi]) * _SCALE[0]],
+                            "coarse_steps_hold_clock": clock_held_coarse,
                             "spread_candidates_s": [c * _SCALE[0] for c in spread],
                             "candidates_s": [c * _SCALE[0] for c in at],
                             "step_s": clock_search_step_s,
@@ -1238,7 +1292,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         if factor > 1:
             no_t = basis.copy()
             no_t[4:] = 0.0
-            if clock_flat:  # the coarse grid cannot see the clock
+            if clock_flat or clock_held_coarse:  # the coarse grid cannot see (or resolve) the clock
                 no_t[0] = 0.0
             u, sv, _ = np.linalg.svd(no_t, full_matrices=False)
             sub = u[:, sv > 1e-6]  # orthonormal, in the identifiable subspace's clock and rotation

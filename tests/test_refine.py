@@ -508,6 +508,53 @@ def test_clock_candidates_take_the_minima_and_a_plateau() -> None:
     assert {2, 8} <= set(got) and len(got) >= 5  # the plateau's ends and points between them
 
 
+def test_plateau_span_is_the_flat_run_around_the_lowest_value() -> None:
+    """The run of scan values around the lowest within 0.1% of the scan's range above it: a flat
+    bottom (what the coarse grid makes of clocks it cannot resolve) spans it, a smooth minimum
+    (a parabola's, as a continuous nod's) does not reach a step either side, and a second basin
+    as low elsewhere is not part of it."""
+    from mocorecon.refine import plateau_span
+
+    flat = np.array([9, 8, 5, 1.0002, 1.0001, 1.0, 1.0003, 1.0002, 4, 9, 9.0])
+    assert plateau_span(flat) == (3, 7)
+    c = np.linspace(-5, 5, 11)
+    assert plateau_span(1 + c ** 2) == (5, 5)  # the next points lie 1/25 of the range above
+    assert plateau_span(np.array([1.0, 5, 9, 5, 1.0, 1.0, 9])) == (0, 0)  # ties elsewhere: the first lowest
+    assert plateau_span(np.full(5, 2.0)) == (0, 4)  # all flat
+
+
+def test_the_clock_on_a_wide_plateau_is_judged_at_every_step_and_held_by_the_coarse_steps(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The validation case's motion and error (X 3 deg / 3 mm, the clock +100 ms) on a non-cubic
+    40x32x24 scan: the coarse scan is flat (within 0.1% of its range) from -200 to -100 ms, and
+    before, the full grid judged only -195 and -150 ms of it, the coarse steps moved the clock,
+    and it ended 23 ms off (the image 1.19 of its target). Every 20 ms step across the plateau is
+    now judged on the full grid, and the coarse steps hold the clock there (measured: 0.6 ms off,
+    the image 0.95 of its target; docs/refinement.md, "The clock's plateau on the coarse grid")."""
+    from mocorecon.io.tracking import write_cross_calibration
+    from mocorecon.pipeline import validate as V
+    from mocorecon.sim import numerics as nm
+
+    sim = simulate(tmp_path / "d", **{**V._SUDDEN, "matrix": (40, 32, 24), "fov_mm": (240.0, 200.0, 160.0)})
+    e = V.REFINE_ERROR
+    err = nm.about(nm.rotation_about(nm.unit(e["axis"]), math.radians(e["rotation_deg"])), np.zeros(3),
+                   e["translation_mm"] * nm.unit(e["direction"]))
+    write_cross_calibration(tmp_path / "xw.txt", err @ sim.patient_from_device)
+    out = tmp_path / "o.nii.gz"
+    assert main(_recon(tmp_path / "d", out, "--refine", "clock_offset,cross_calibration", "--cross-calibration",
+                       str(tmp_path / "xw.txt"), "--clock-offset", str(sim.clock_offset_s + e["clock_s"]))) == 0
+    capsys.readouterr()
+    ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
+    scan = ref["clock_search"]
+    lo, hi = scan["plateau_s"]
+    assert hi - lo >= 0.04 - 1e-9 and lo - 0.02 <= -e["clock_s"] <= hi + 0.02  # wide, around the truth
+    steps = np.arange(lo, hi + 1e-9, scan["step_s"])
+    judged = np.array(scan["candidates_s"])
+    assert all(np.abs(judged - c).min() < 1e-9 for c in steps)  # every step across it
+    assert scan["coarse_steps_hold_clock"]
+    assert ref["accepted"] and abs(ref["refined"]["clock_offset_s"] - sim.clock_offset_s) <= 0.01
+
+
 _SMALL_N = (8, 8, 6)
 _SMALL_R = _SMALL_N[1] * _SMALL_N[2]
 
