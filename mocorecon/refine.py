@@ -144,13 +144,19 @@ _HELD_OUT_MOVED_VOXELS = 0.1
 #: The spacing (s) of the clocks over the bounds judged on the full grid beside the coarse scan's
 #: minima when the coarse grid cannot see the clock and no anchored scan is possible.
 _SPREAD_CANDIDATES_S = 0.1
-#: Coarse-scan residuals within this fraction of the scan's range (highest minus lowest) above
-#: its lowest form a plateau of clock candidates (:func:`clock_candidates`, :func:`plateau_span`).
-#: Measured (docs/refinement.md, "The clock's plateau on the coarse grid"): at 32^3 the coarse
-#: scan is flat to 0.04% of its range from -200 to -80 ms for a true -100 ms, and on a
-#: 40x32x24 scan to 0.06% from -200 to -100 ms; the next points lie 1.2% and 0.13% above. A
-#: smooth minimum (a continuous nod's) stays within 0.1% over one step of the scan at most.
-_PLATEAU = 1e-3
+#: Coarse-scan residuals within this fraction of the lowest form a plateau of clock candidates.
+_PLATEAU = 1e-4
+#: The coarse scan's basin around its lowest point: the residuals within this fraction of the
+#: scan's range (highest minus lowest) above the lowest (:func:`plateau_span`). Measured
+#: (docs/refinement.md, "The clock's plateau on the coarse grid"): at 32^3 the coarse scan is
+#: flat to 0.04% of its range from -200 to -80 ms for a true -100 ms (the next point 1.2%
+#: above); on a 40x32x24 scan to 0.06% from -200 to -100 ms; on a sagittal 32x32x28 slab the
+#: truth lay 0.7% above a coarse minimum 112 ms away.
+_BASIN = 0.01
+#: The full grid resolves the basin when its judge's residuals across it differ by at least this
+#: fraction (measured: 3-22% on the sudden moves above, 0.1% on a continuous nod, whose judge
+#: cannot tell the clocks apart).
+_BASIN_CONTRAST = 0.01
 #: CG iterations of x at each clock of the coarse grid's scan (warm-started from the same x).
 _SCAN_ITERATIONS = 6
 #: CG iterations of x at a trial theta of the line search (warm-started from the last x).
@@ -578,30 +584,25 @@ def scan_vertex(c: np.ndarray, v: np.ndarray, i: int) -> float:
     return float(np.clip(x1 - 0.5 * num / den, x0, x2))
 
 
-def _plateau_level(v: np.ndarray, fraction: float = _PLATEAU) -> float:
-    """The highest residual of the scan's plateau: ``fraction`` of the range above the lowest."""
-    return float(v.min() + fraction * (v.max() - v.min()))
-
-
 def clock_candidates(values: np.ndarray, best: int = 3, plateau: int = 5) -> list[int]:
     """Indices of the clock-scan values (residuals at increasing clocks) to judge on the full
     grid: the ``best`` lowest local minima, then up to ``plateau`` evenly spaced points of the
-    values within :data:`_PLATEAU` of the scan's range above the lowest. Such a plateau holds
-    clocks the coarse grid cannot tell apart: the readouts acquired during the moves lie outside
-    its central k-space (measured at 48^3: one value from -240 to -60 ms for a true -100 ms)."""
+    values within :data:`_PLATEAU` of the lowest. Such a plateau holds clocks the coarse grid
+    cannot tell apart: the readouts acquired during the moves lie outside its central k-space
+    (measured at 48^3: one value from -240 to -60 ms for a true -100 ms)."""
     v = np.asarray(values, dtype=np.float64)
     out = _lowest_minima(v, best)
-    flat = np.nonzero(v <= _plateau_level(v))[0]
+    flat = np.nonzero(v <= v.min() * (1 + _PLATEAU))[0]
     picks = flat[np.unique(np.linspace(0, len(flat) - 1, min(len(flat), plateau)).round().astype(int))]
     return out + [int(i) for i in picks if int(i) not in out]
 
 
-def plateau_span(values: np.ndarray, fraction: float = _PLATEAU) -> tuple[int, int]:
+def plateau_span(values: np.ndarray, fraction: float = _BASIN) -> tuple[int, int]:
     """First and last index (inclusive) of the run of clock-scan values (residuals at increasing
-    clocks) around the lowest that stay on its plateau (within :data:`_PLATEAU` of the scan's
-    range above the lowest): the clocks the coarse grid cannot tell from its minimum."""
+    clocks) around the lowest within ``fraction`` of the scan's range (highest minus lowest) above
+    the lowest: the basin of clocks the coarse grid cannot reliably tell from its minimum."""
     v = np.asarray(values, dtype=np.float64)
-    level = _plateau_level(v, fraction)
+    level = float(v.min() + fraction * (v.max() - v.min()))
     lo = hi = int(np.argmin(v))
     while lo > 0 and v[lo - 1] <= level:
         lo -= 1
@@ -1186,16 +1187,19 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 spread = []
             at_minima = list(at)
             at = at + [c for c in spread if c not in at]
-            # The plateau around the scan's lowest point: the clocks the coarse grid cannot tell
-            # apart, judged on the full grid at every step of the scan across it when the judge is
-            # anchored (one prediction each; the coarse scan skips some of them). Measured
-            # (docs/refinement.md, "The clock's plateau on the coarse grid"): on a 40x32x24 scan
-            # the coarse values from -200 to -100 ms lay within 0.06% of the scan's range, the
-            # candidates within 1e-4 of the lowest value were -195 and -150 ms, and the clock
-            # ended 23 ms off (true -100).
+            # The basin around the coarse scan's lowest point (within 1% of the scan's range):
+            # clocks the coarse grid cannot reliably tell apart, judged on the full grid at every
+            # step of the scan across it and one step beside it when the judge is anchored (one
+            # prediction each; the coarse scan skips some of them). Measured (docs/refinement.md,
+            # "The clock's plateau on the coarse grid"): on a 40x32x24 scan the coarse values from
+            # -200 to -100 ms lay within 0.06% of the scan's range, the candidates within 1e-4 of
+            # the lowest value were -195 and -150 ms, and the clock ended 23 ms off (true -100); on
+            # a sagittal slab the coarse minimum lay at -212 ms, the truth (-100) 0.7% above it,
+            # and the clock was left 100 ms off (rejected).
             p_lo, p_hi = plateau_span(v)
-            wide = bool(cs[p_hi] - cs[p_lo] >= 2 * step_u - 1e-9)  # more than one step: not resolved
-            span = [on_grid(float(c)) for c in np.arange(cs[p_lo], cs[p_hi] + 1e-9, step_u)] if wide else []
+            wide = bool(cs[p_hi] - cs[p_lo] >= 2 * step_u - 1e-9)  # more than one step
+            span = [on_grid(float(c)) for c in np.arange(cs[p_lo] - step_u, cs[p_hi] + step_u + 1e-9, step_u)
+                    if abs(c) <= bounds[0] + 1e-9] if wide else []
             at_span = at + [c for c in span if c not in at]
 
             def judged(cands: list[float], th0: Tensor = theta) -> tuple[Tensor, _Problem, Any]:
@@ -1209,16 +1213,24 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 return m, p, _anchored_scan(p, th0, train, m, np.array(cands), lam, dv_full)
 
             m_j, judge, anchored_j = judged(at_span) if len(at_span) > len(at) else judged(at)
-            if anchored_j is not None:
-                at = at_span
-            elif len(at_span) > len(at):
+            if anchored_j is None and len(at_span) > len(at):
                 m_j, judge, anchored_j = judged(at)
-            at_theta = [torch.cat([theta.new_tensor([c]), theta[1:]]) for c in at]
-            for c, th in zip(at, at_theta):
+            use_span = anchored_j is not None and len(at_span) > len(at)
+            vals: dict[float, tuple[float, Tensor]] = {}
+            for c in (at_span if use_span else at):
+                th = torch.cat([theta.new_tensor([c]), theta[1:]])
                 x_f, val = (anchored_j[1], anchored_j[0](c)) if anchored_j is not None else \
                     judge.fit(th, train, m_j, None, lam, 5)
-                if val < best[0]:
-                    best = (val, c, x_f)
+                vals[c] = (val, x_f)
+            # the full grid resolves the basin when its residuals across it differ by 1% (a
+            # continuous nod's differ by 0.1%: then its points do not compete, measured to pick
+            # the basin's edge, 20 ms from the truth)
+            span_v = np.array([vals[c][0] for c in span]) if use_span else np.zeros(0)
+            resolved = bool(use_span and span_v.max() >= span_v.min() * (1 + _BASIN_CONTRAST))
+            for c in (at_span if resolved else at):
+                if vals[c][0] < best[0]:
+                    best = (vals[c][0], c, vals[c][1])
+            at = at_span if use_span else at
             if best[1] in spread and best[1] not in at_minima:
                 # a spread clock won: a local scan around it on the full grid, every fit from
                 # that clock's x (the same start, so that they compare), steps of half and then a
@@ -1244,15 +1256,16 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             x_full_start = best[2]
             theta = theta.clone()
             theta[0] = best[1]
-            # A plateau wider than the scan's step around the choice: the coarse grid cannot resolve
-            # the clock there, so its steps hold it (the full grid's steps refine it). Measured
-            # (docs/refinement.md, "The clock's plateau on the coarse grid"): on the 40x32x24 scan,
-            # the full grid chose -100 ms (true -100) and the coarse steps took it to -210 ms.
-            clock_held_coarse = wide and bool(cs[p_lo] - step_u - 1e-9 <= best[1] <= cs[p_hi] + step_u + 1e-9)
+            # The full grid's choice in a basin wider than the scan's step: the coarse grid cannot
+            # resolve the clock there, so its steps hold it (the full grid's steps refine it).
+            # Measured (docs/refinement.md, "The clock's plateau on the coarse grid"): on the
+            # 40x32x24 scan, the full grid chose -100 ms (true -100) and the coarse steps took it
+            # to -210 ms.
+            clock_held_coarse = resolved and bool(cs[p_lo] - step_u - 1e-9 <= best[1] <= cs[p_hi] + step_u + 1e-9)
             clock_search = {"best_correction_s": best[1] * _SCALE[0], "scan_grid": scan_grid,
                             "candidates_judged": clock_search_judge,
-                            "plateau_s": [float(cs[p_lo]) * _SCALE[0], float(cs[p_hi]) * _SCALE[0]],
-                            "coarse_steps_hold_clock": clock_held_coarse,
+                            "basin_s": [float(cs[p_lo]) * _SCALE[0], float(cs[p_hi]) * _SCALE[0]],
+                            "basin_resolved": resolved, "coarse_steps_hold_clock": clock_held_coarse,
                             "spread_candidates_s": [c * _SCALE[0] for c in spread],
                             "candidates_s": [c * _SCALE[0] for c in at],
                             "step_s": clock_search_step_s,

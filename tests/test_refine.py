@@ -307,6 +307,11 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     scan = ref["clock_search"]  # the clock scan: its best candidate, where the local steps start
     assert scan["step_s"] == pytest.approx(0.02) and scan["best_correction_s"] in scan["candidates_s"]
     assert abs(scan["best_correction_s"] - 0.06) <= 0.02 + 1e-9  # the truth: 60 ms
+    # the coarse scan's basin spans several steps, but the full grid's judge cannot tell its
+    # clocks apart under this continuous motion (docs/refinement.md, "The clock's plateau on the
+    # coarse grid"): they do not compete, and the coarse steps may move the clock
+    assert scan["basin_s"][1] - scan["basin_s"][0] >= 0.04 - 1e-9
+    assert not scan["basin_resolved"] and not scan["coarse_steps_hold_clock"]
     # the scan's curve; the candidates are its minima, each refined between its neighbours
     c, v = np.array(scan["scan_corrections_s"]), np.array(scan["scan_residuals"])
     assert len(c) == len(v) > 13 and (np.diff(c) > 0).all()  # every fourth step (13) and more beside the minima
@@ -509,10 +514,10 @@ def test_clock_candidates_take_the_minima_and_a_plateau() -> None:
 
 
 def test_plateau_span_is_the_flat_run_around_the_lowest_value() -> None:
-    """The run of scan values around the lowest within 0.1% of the scan's range above it: a flat
-    bottom (what the coarse grid makes of clocks it cannot resolve) spans it, a smooth minimum
-    (a parabola's, as a continuous nod's) does not reach a step either side, and a second basin
-    as low elsewhere is not part of it."""
+    """The run of scan values around the lowest within 1% of the scan's range above it: a flat
+    bottom (what the coarse grid makes of clocks it cannot resolve) spans it, a parabola whose
+    neighbouring points lie 4% of the range above does not, and a second basin as low elsewhere
+    is not part of it."""
     from mocorecon.refine import plateau_span
 
     flat = np.array([9, 8, 5, 1.0002, 1.0001, 1.0, 1.0003, 1.0002, 4, 9, 9.0])
@@ -526,11 +531,12 @@ def test_plateau_span_is_the_flat_run_around_the_lowest_value() -> None:
 def test_the_clock_on_a_wide_plateau_is_judged_at_every_step_and_held_by_the_coarse_steps(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The validation case's motion and error (X 3 deg / 3 mm, the clock +100 ms) on a non-cubic
-    40x32x24 scan: the coarse scan is flat (within 0.1% of its range) from -200 to -100 ms, and
+    40x32x24 scan: the coarse scan is flat (within 0.06% of its range) from -200 to -100 ms, and
     before, the full grid judged only -195 and -150 ms of it, the coarse steps moved the clock,
-    and it ended 23 ms off (the image 1.19 of its target). Every 20 ms step across the plateau is
-    now judged on the full grid, and the coarse steps hold the clock there (measured: 0.6 ms off,
-    the image 0.95 of its target; docs/refinement.md, "The clock's plateau on the coarse grid")."""
+    and it ended 23 ms off (the image 1.19 of its target). Every 20 ms step across the basin
+    (within 1% of the scan's range) and one beside it is now judged on the full grid, which
+    resolves it, and the coarse steps hold the clock there (measured: 0.6 ms off, the image 0.95
+    of its target; docs/refinement.md, "The clock's plateau on the coarse grid")."""
     from mocorecon.io.tracking import write_cross_calibration
     from mocorecon.pipeline import validate as V
     from mocorecon.sim import numerics as nm
@@ -546,12 +552,12 @@ def test_the_clock_on_a_wide_plateau_is_judged_at_every_step_and_held_by_the_coa
     capsys.readouterr()
     ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
     scan = ref["clock_search"]
-    lo, hi = scan["plateau_s"]
+    lo, hi = scan["basin_s"]
     assert hi - lo >= 0.04 - 1e-9 and lo - 0.02 <= -e["clock_s"] <= hi + 0.02  # wide, around the truth
-    steps = np.arange(lo, hi + 1e-9, scan["step_s"])
+    steps = np.arange(lo - scan["step_s"], hi + scan["step_s"] + 1e-9, scan["step_s"])
     judged = np.array(scan["candidates_s"])
-    assert all(np.abs(judged - c).min() < 1e-9 for c in steps)  # every step across it
-    assert scan["coarse_steps_hold_clock"]
+    assert all(np.abs(judged - c).min() < 1e-9 for c in steps)  # every step across it and one beside
+    assert scan["basin_resolved"] and scan["coarse_steps_hold_clock"]
     assert ref["accepted"] and abs(ref["refined"]["clock_offset_s"] - sim.clock_offset_s) <= 0.01
 
 
