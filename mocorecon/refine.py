@@ -22,9 +22,10 @@ phase; the NUFFT's derivative in its sample positions is
   bumps of that width), so the clock is first scanned over its bounds on the coarse grid (in
   80 ms steps, then 40 ms and 20 ms ones beside the three best local minima so far: measured,
   the same candidates as 20 ms steps throughout, in half the time) and its three best local minima,
-  plus up to 5 points of a plateau the coarse grid cannot resolve (:func:`clock_candidates`; where
-  the flat run around the scan's lowest point spans more than a step, :func:`plateau_span`, every
-  step across it, and the coarse steps then hold the clock),
+  plus up to 5 points of a plateau the coarse grid cannot resolve (:func:`clock_candidates`; and
+  where the basin around the scan's lowest point, within 1% of its range, spans more than a step,
+  :func:`plateau_span`, every step across it and one beside it, which compete when the full grid
+  resolves the basin; the coarse steps then hold the clock),
   judged on the full grid (each at the scan's parabolic minimum beside it, with the dominant
   state's maps for every readout: ``x`` fitted once to the readouts that no candidate moves, then
   each candidate's residual of the others at that ``x``, :func:`_anchored_scan`; under continuous

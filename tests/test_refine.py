@@ -528,37 +528,50 @@ def test_plateau_span_is_the_flat_run_around_the_lowest_value() -> None:
     assert plateau_span(np.full(5, 2.0)) == (0, 4)  # all flat
 
 
-def test_the_clock_on_a_wide_plateau_is_judged_at_every_step_and_held_by_the_coarse_steps(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """The validation case's motion and error (X 3 deg / 3 mm, the clock +100 ms) on a non-cubic
-    40x32x24 scan: the coarse scan is flat (within 0.06% of its range) from -200 to -100 ms, and
-    before, the full grid judged only -195 and -150 ms of it, the coarse steps moved the clock,
-    and it ended 23 ms off (the image 1.19 of its target). Every 20 ms step across the basin
-    (within 1% of the scan's range) and one beside it is now judged on the full grid, which
-    resolves it, and the coarse steps hold the clock there (measured: 0.6 ms off, the image 0.95
-    of its target; docs/refinement.md, "The clock's plateau on the coarse grid")."""
+def _refine_the_validation_error(tmp_path: Path, **spec: Any) -> dict[str, Any]:
+    """The validation case's moves (``V._SUDDEN``) at ``spec``'s shape, refined through the CLI from
+    its error (X 3 deg / 3 mm, the clock +100 ms): the sidecar's ``refinement`` and the clock's truth."""
     from mocorecon.io.tracking import write_cross_calibration
     from mocorecon.pipeline import validate as V
     from mocorecon.sim import numerics as nm
 
-    sim = simulate(tmp_path / "d", **{**V._SUDDEN, "matrix": (40, 32, 24), "fov_mm": (240.0, 200.0, 160.0)})
+    sim = simulate(tmp_path / "d", **{**V._SUDDEN, **spec})
     e = V.REFINE_ERROR
     err = nm.about(nm.rotation_about(nm.unit(e["axis"]), math.radians(e["rotation_deg"])), np.zeros(3),
                    e["translation_mm"] * nm.unit(e["direction"]))
     write_cross_calibration(tmp_path / "xw.txt", err @ sim.patient_from_device)
-    out = tmp_path / "o.nii.gz"
-    assert main(_recon(tmp_path / "d", out, "--refine", "clock_offset,cross_calibration", "--cross-calibration",
-                       str(tmp_path / "xw.txt"), "--clock-offset", str(sim.clock_offset_s + e["clock_s"]))) == 0
-    capsys.readouterr()
+    assert main(_recon(tmp_path / "d", tmp_path / "o.nii.gz", "--refine", "clock_offset,cross_calibration",
+                       "--cross-calibration", str(tmp_path / "xw.txt"),
+                       "--clock-offset", str(sim.clock_offset_s + e["clock_s"]))) == 0
     ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
+    return {**ref, "true_clock_s": sim.clock_offset_s, "given_error_s": e["clock_s"]}
+
+
+@pytest.mark.parametrize("spec", [
+    # non-cubic: the coarse scan flat (within 0.06% of its range) from -200 to -100 ms; before, the
+    # full grid judged only -195 and -150 ms of it and the clock ended 23 ms off (the image 1.19 of
+    # its target; now 0.6 ms, 0.95)
+    {"matrix": (40, 32, 24), "fov_mm": (240.0, 200.0, 160.0)},
+    # the seed paper's sagittal slab (left-handed read/phase/slice): the coarse minimum at -212 ms,
+    # the truth 0.7% of the scan's range above it; before, rejected with the clock 100 ms off (the
+    # image 1.35 of its target; now 1.2 ms, 0.92)
+    {"scenario": "paper", "matrix": (32, 32, 28), "fov_mm": (240.0, 240.0, 200.0), "motion": "sudden"},
+], ids=["40x32x24", "sagittal"])
+def test_the_clocks_of_the_coarse_scans_basin_are_judged_on_the_full_grid(
+        spec: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Every 20 ms step across the coarse scan's basin (within 1% of its range around the lowest)
+    and one beside it is judged on the full grid, which resolves it, and the coarse steps hold the
+    clock there (docs/refinement.md, "The clock's plateau on the coarse grid")."""
+    ref = _refine_the_validation_error(tmp_path, **spec)
+    capsys.readouterr()
     scan = ref["clock_search"]
     lo, hi = scan["basin_s"]
-    assert hi - lo >= 0.04 - 1e-9 and lo - 0.02 <= -e["clock_s"] <= hi + 0.02  # wide, around the truth
+    assert hi - lo >= 0.04 - 1e-9 and lo - 0.02 <= -ref["given_error_s"] <= hi + 0.02  # wide, around the truth
     steps = np.arange(lo - scan["step_s"], hi + scan["step_s"] + 1e-9, scan["step_s"])
     judged = np.array(scan["candidates_s"])
     assert all(np.abs(judged - c).min() < 1e-9 for c in steps)  # every step across it and one beside
     assert scan["basin_resolved"] and scan["coarse_steps_hold_clock"]
-    assert ref["accepted"] and abs(ref["refined"]["clock_offset_s"] - sim.clock_offset_s) <= 0.01
+    assert ref["accepted"] and abs(ref["refined"]["clock_offset_s"] - ref["true_clock_s"]) <= 0.01
 
 
 _SMALL_N = (8, 8, 6)
