@@ -24,7 +24,7 @@ phase; the NUFFT's derivative in its sample positions is
   the same candidates as 20 ms steps throughout, in half the time) and its three best local minima,
   plus up to 5 points of a plateau the coarse grid cannot resolve (:func:`clock_candidates`; and
   where the basin around the scan's lowest point, within 1% of its range, spans more than a step,
-  :func:`plateau_span`, every step across it and one beside it, which compete when the full grid
+  :func:`basin_span`, every step across it and one beside it, which compete when the full grid
   resolves the basin; the coarse steps then hold the clock),
   judged on the full grid (each at the scan's parabolic minimum beside it, with the dominant
   state's maps for every readout: ``x`` fitted once to the readouts that no candidate moves, then
@@ -135,7 +135,7 @@ from .operators.support import box_of_maps
 from .options import REFINABLE
 from .solvers.cg import cg
 
-__all__ = ["RefinementResult", "clock_candidates", "plateau_span", "refine_calibration", "REFINABLE"]
+__all__ = ["RefinementResult", "clock_candidates", "basin_span", "refine_calibration", "REFINABLE"]
 
 #: theta's scaling: one unit is 10 ms, 1 deg or 1 mm.
 _SCALE = np.array([0.01] + [math.radians(1.0)] * 3 + [1.0] * 3)
@@ -148,7 +148,7 @@ _SPREAD_CANDIDATES_S = 0.1
 #: Coarse-scan residuals within this fraction of the lowest form a plateau of clock candidates.
 _PLATEAU = 1e-4
 #: The coarse scan's basin around its lowest point: the residuals within this fraction of the
-#: scan's range (highest minus lowest) above the lowest (:func:`plateau_span`). Measured
+#: scan's range (highest minus lowest) above the lowest (:func:`basin_span`). Measured
 #: (docs/refinement.md, "The clock's plateau on the coarse grid"): at 32^3 the coarse scan is
 #: flat to 0.04% of its range from -200 to -80 ms for a true -100 ms (the next point 1.2%
 #: above); on a 40x32x24 scan to 0.06% from -200 to -100 ms; on a sagittal 32x32x28 slab the
@@ -598,7 +598,7 @@ def clock_candidates(values: np.ndarray, best: int = 3, plateau: int = 5) -> lis
     return out + [int(i) for i in picks if int(i) not in out]
 
 
-def plateau_span(values: np.ndarray, fraction: float = _BASIN) -> tuple[int, int]:
+def basin_span(values: np.ndarray, fraction: float = _BASIN) -> tuple[int, int]:
     """First and last index (inclusive) of the run of clock-scan values (residuals at increasing
     clocks) around the lowest within ``fraction`` of the scan's range (highest minus lowest) above
     the lowest: the basin of clocks the coarse grid cannot reliably tell from its minimum."""
@@ -1197,7 +1197,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             # the lowest value were -195 and -150 ms, and the clock ended 23 ms off (true -100); on
             # a sagittal slab the coarse minimum lay at -212 ms, the truth (-100) 0.7% above it,
             # and the clock was left 100 ms off (rejected).
-            p_lo, p_hi = plateau_span(v)
+            p_lo, p_hi = basin_span(v)
             wide = bool(cs[p_hi] - cs[p_lo] >= 2 * step_u - 1e-9)  # more than one step
             span = [on_grid(float(c)) for c in np.arange(cs[p_lo] - step_u, cs[p_hi] + step_u + 1e-9, step_u)
                     if abs(c) <= bounds[0] + 1e-9] if wide else []

@@ -513,19 +513,19 @@ def test_clock_candidates_take_the_minima_and_a_plateau() -> None:
     assert {2, 8} <= set(got) and len(got) >= 5  # the plateau's ends and points between them
 
 
-def test_plateau_span_is_the_flat_run_around_the_lowest_value() -> None:
+def test_basin_span_is_the_run_around_the_lowest_value() -> None:
     """The run of scan values around the lowest within 1% of the scan's range above it: a flat
     bottom (what the coarse grid makes of clocks it cannot resolve) spans it, a parabola whose
     neighbouring points lie 4% of the range above does not, and a second basin as low elsewhere
     is not part of it."""
-    from mocorecon.refine import plateau_span
+    from mocorecon.refine import basin_span
 
     flat = np.array([9, 8, 5, 1.0002, 1.0001, 1.0, 1.0003, 1.0002, 4, 9, 9.0])
-    assert plateau_span(flat) == (3, 7)
+    assert basin_span(flat) == (3, 7)
     c = np.linspace(-5, 5, 11)
-    assert plateau_span(1 + c ** 2) == (5, 5)  # the next points lie 1/25 of the range above
-    assert plateau_span(np.array([1.0, 5, 9, 5, 1.0, 1.0, 9])) == (0, 0)  # ties elsewhere: the first lowest
-    assert plateau_span(np.full(5, 2.0)) == (0, 4)  # all flat
+    assert basin_span(1 + c ** 2) == (5, 5)  # the next points lie 1/25 of the range above
+    assert basin_span(np.array([1.0, 5, 9, 5, 1.0, 1.0, 9])) == (0, 0)  # ties elsewhere: the first lowest
+    assert basin_span(np.full(5, 2.0)) == (0, 4)  # all flat
 
 
 def _refine_the_validation_error(tmp_path: Path, **spec: Any) -> dict[str, Any]:
