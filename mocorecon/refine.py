@@ -272,6 +272,11 @@ def _rigid(theta: Tensor) -> Tensor:
     return torch.cat([top, out[3:]], dim=0)
 
 
+def _at_clock(theta: Tensor, clock: float) -> Tensor:
+    """``theta`` (7,) with its clock correction (scaled units: 10 ms) set to ``clock``."""
+    return torch.cat([theta.new_tensor([float(clock)]), theta[1:]])
+
+
 def _with_samples(rows: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
     """``rows`` (r,) and ``mask`` (r, S) less the readouts without a sample in ``mask`` (the
     coarse grid keeps about a quarter of them)."""
@@ -644,9 +649,7 @@ def _clock_displacement_mm(prob: _Problem, theta: Tensor, rows: Tensor, clocks: 
         ref = prob.motion(theta)[rows].clone()
         out = torch.zeros(len(rows), dtype=torch.float64)
         for c in clocks:
-            th = theta.clone()
-            th[0] = float(c)
-            out = torch.maximum(out, _displacement_mm(prob.motion(th)[rows], ref))
+            out = torch.maximum(out, _displacement_mm(prob.motion(_at_clock(theta, c))[rows], ref))
     return out
 
 
@@ -676,17 +679,15 @@ def _anchored_scan(prob: _Problem, theta: Tensor, rows: Tensor, mask: Tensor, cl
     moved = _clock_displacement_mm(prob, theta, rows, clocks) >= 0.01 * float(dv.min())
     if float((~moved).double().mean()) < _ANCHOR_MIN_FRACTION:
         return None
-    thetas = [torch.cat([theta.new_tensor([float(c)]), theta[1:]]) for c in clocks]
+    thetas = [_at_clock(theta, c) for c in clocks]
     m_fit = prob.in_band([theta], rows, mask & ~moved[:, None])
     x = prob.solve_x(theta, rows, m_fit, None, lam, _ANCHOR_ITERATIONS)
     sens = rows[moved]
     m_s = prob.in_band(thetas, sens, mask[moved])
 
     def scan(c: float) -> float:
-        th = theta.clone()
-        th[0] = float(c)
         with torch.no_grad():
-            return float(prob.residual(th, x, sens, m_s))
+            return float(prob.residual(_at_clock(theta, c), x, sens, m_s))
 
     return scan, x
 
@@ -1133,9 +1134,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             # width): scan it on the coarse grid, then judge its best local minima on the full
             # grid (the coarse grid keeps only the central k-space, where moves show less).
             def scan(c: float, p: _Problem = prob, th0: Tensor = theta, m: Tensor = m_tr, xs: Tensor = x_tr) -> float:
-                th = th0.clone()
-                th[0] = float(c)
-                return p.fit(th, train, m, xs, lam, _SCAN_ITERATIONS)[1]  # each from the same start
+                return p.fit(_at_clock(th0, c), train, m, xs, lam, _SCAN_ITERATIONS)[1]  # each from the same start
 
             step_u = clock_search_step_s / _SCALE[0]
 
@@ -1204,8 +1203,8 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             at_span = at + [c for c in span if c not in at]
 
             def judged(cands: list[float], th0: Tensor = theta) -> tuple[Tensor, _Problem, Any]:
-                ths = [torch.cat([th0.new_tensor([c]), th0[1:]]) for c in cands]
-                m = full.in_band(ths, train, inside_f[train])  # inside the box at every candidate
+                # inside the box at every candidate
+                m = full.in_band([_at_clock(th0, c) for c in cands], train, inside_f[train])
                 p = full.one_state(th0, train, m)
                 # anchored: x fitted once to the readouts no candidate moves, then each candidate's
                 # residual of the others at that x (measured: the same choice as a fit per candidate
@@ -1213,15 +1212,14 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 # candidates); under continuous motion (too few readouts unmoved) a fit per candidate
                 return m, p, _anchored_scan(p, th0, train, m, np.array(cands), lam, dv_full)
 
-            m_j, judge, anchored_j = judged(at_span) if len(at_span) > len(at) else judged(at)
-            if anchored_j is None and len(at_span) > len(at):
+            m_j, judge, anchored_j = judged(at_span)
+            if anchored_j is None and len(at_span) > len(at):  # a fit per candidate: the candidates as before
                 m_j, judge, anchored_j = judged(at)
             use_span = anchored_j is not None and len(at_span) > len(at)
             vals: dict[float, tuple[float, Tensor]] = {}
             for c in (at_span if use_span else at):
-                th = torch.cat([theta.new_tensor([c]), theta[1:]])
                 x_f, val = (anchored_j[1], anchored_j[0](c)) if anchored_j is not None else \
-                    judge.fit(th, train, m_j, None, lam, 5)
+                    judge.fit(_at_clock(theta, c), train, m_j, None, lam, 5)
                 vals[c] = (val, x_f)
             # the full grid resolves the basin when its residuals across it differ by 1% (a
             # continuous nod's differ by 0.1%: then its points do not compete, measured to pick
@@ -1240,8 +1238,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
 
                 def local(c: float, p: _Problem = judge, th0: Tensor = theta, m: Tensor = m_j,
                           xs: Tensor | None = best[2], store: dict[float, Tensor] = x_at) -> float:
-                    store[c], val = p.fit(torch.cat([th0.new_tensor([c]), th0[1:]]), train, m, xs, lam,
-                                         _SCAN_ITERATIONS)
+                    store[c], val = p.fit(_at_clock(th0, c), train, m, xs, lam, _SCAN_ITERATIONS)
                     return val
 
                 pts = {best[1]: local(best[1])}
