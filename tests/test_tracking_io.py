@@ -269,6 +269,24 @@ def test_xpace_status_and_decision(tmp_path):
     np.testing.assert_allclose(log.poses, np.tile(np.eye(4), (3, 1, 1)), atol=0)
 
 
+def test_xpace_lines_may_carry_fields_after_the_status(tmp_path):
+    """DESIGN: data lines are 'frame time_us x y z ( qx qy qz ) q0 status ...': 12 fields at
+    least; the decision is the 15th (without it: off), later fields are ignored."""
+    text = XPACE_HEAD + (
+        "1 1000000 0 0 0 ( 0 0 0 ) 1 +\n"  # 12: no decision
+        "2 1016667 1 0 0 ( 0 0 0 ) 1 + 0.5\n"  # 13
+        "3 1033333 2 0 0 ( 0 0 0 ) 1 + 0.5 0.1\n"  # 14
+        "4 1050000 3 0 0 ( 0 0 0 ) 1 + 0.5 0.1 - extra 7\n"  # 17: rejected, extras ignored
+        "5 1066667 4 0 0 ( 0 0 0 ) 1 + 0.5 0.1 + extra\n"  # 16: accepted
+    )
+    log = read_tracking(_write(tmp_path, "wide.log", text), "xpace")
+    np.testing.assert_array_equal(log.frame_ids, [1, 2, 3, 5])
+    assert log.n_missing == 1
+    np.testing.assert_allclose(log.poses[:, 0, 3], [0.0, 1.0, 2.0, 4.0], atol=1e-12)  # relative to the initial pose
+    with pytest.raises(InputError, match=r"short\.log:3: expected 'frame time_us .* got 11"):
+        read_tracking(_write(tmp_path, "short.log", XPACE_HEAD + "1 1000000 0 0 0 ( 0 0 0 ) 1\n"), "xpace")
+
+
 def test_xpace_truncated_last_line_is_dropped_with_warning(tmp_path):
     text = XPACE_HEAD + "1 1000000 0 0 0 ( 0 0 0 ) 1 + 0 0 *\n2 1016667 0.1 0 0 ( 0"
     with pytest.warns(TrackingWarning, match=r"tr\.log:4: .*truncated last line"):

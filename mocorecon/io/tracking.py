@@ -553,16 +553,19 @@ def _xpace_wrap_hint(prev: float, cur: float) -> str:
 
 def _parse_xpace_sample(tokens: Sequence[str], where: str
                         ) -> tuple[int, float, list[float], list[float]] | None:
-    """One XPACE data line -> (frame, time_us, t_mm, q_wxyz), or None if error or rejected."""
-    if len(tokens) not in (12, 15):
+    """One XPACE data line -> (frame, time_us, t_mm, q_wxyz), or None if error or rejected.
+    The line is ``frame time_us x y z ( qx qy qz ) q0 status`` (12 fields) and, usually,
+    ``diff_distance diff_rotation decision``; a line without the decision (13 or 14 fields)
+    counts as 'off' (``*``), and fields after the decision are ignored."""
+    if len(tokens) < 12 or tokens[5] != "(" or tokens[9] != ")":
         raise InputError(
             f"{where}: expected 'frame time_us x y z ( qx qy qz ) q0 status diff_distance "
-            f"diff_rotation decision' (15 fields), got {len(tokens)}"
+            f"diff_rotation decision' (15 fields, at least the first 12), got {len(tokens)}"
         )
     status = tokens[11]
     if status not in _XPACE_STATUS:
         raise InputError(f"{where}: unknown status {status!r} (expected one of + ~ !)")
-    decision = tokens[14] if len(tokens) == 15 else "*"
+    decision = tokens[14] if len(tokens) >= 15 else "*"
     if decision not in _XPACE_DECISION:
         raise InputError(f"{where}: unknown accept decision {decision!r} (expected one of + - *)")
     if _XPACE_STATUS[status] == "error" or _XPACE_DECISION[decision] == "reject":
