@@ -176,10 +176,13 @@ def test_non_rigid_cross_calibration(dataset: Path, tmp_path: Path, capsys: pyte
 
 
 def test_unknown_format_and_bad_flag(dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # a bad value given on the command line is named as the command line's, not the YAML file's
     rc, err = _err(["recon", str(dataset / "recon.yaml"), "--set", "tracking_format=fbx"], capsys)
-    assert rc == 2 and "tracking_format" in err and "recon.yaml" in err
+    assert rc == 2 and "command line: key 'tracking_format'" in err and "recon.yaml" not in err
+    rc, err = _err(["recon", str(dataset / "recon.yaml"), "--iterations", "0"], capsys)
+    assert rc == 2 and "command line: key 'iterations'" in err
     rc, err = _err(["recon", "--bogus"], capsys)
-    assert rc == 2
+    assert rc == 2 and "unrecognized arguments: --bogus" in err and "mocorecon: mocorecon" not in err
     rc, err = _err(["recon", str(dataset / "recon.yaml"), "--set", "nosuchkey=1"], capsys)
     assert rc == 2 and "nosuchkey" in err
 

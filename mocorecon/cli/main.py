@@ -52,7 +52,9 @@ class _Parser(argparse.ArgumentParser):
     """argparse that raises ConfigError (exit 2, one line) instead of exiting."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        raise ConfigError(f"{self.prog}: {message}")
+        # the error line already starts "mocorecon: error:"; a subcommand's name stays
+        command = self.prog.removeprefix("mocorecon").strip()
+        raise ConfigError(f"{command}: {message}" if command else message)
 
 
 class _HelpFormatter(argparse.HelpFormatter):

@@ -263,16 +263,7 @@ def _check(key: str, value: Any, where: str, base: Path | None) -> Any:
             raise bad(str(exc)) from None
         return str(value)
     if key == "refine":
-        items = value.split(",") if isinstance(value, str) else value
-        if not isinstance(items, list) or not all(isinstance(v, str) for v in items):
-            raise bad(f"a list (or comma-separated string) of {', '.join(REFINABLE)}")
-        items = [v.strip().lower() for v in items if v.strip()]
-        unknown = [v for v in items if v not in REFINABLE]
-        if unknown:
-            raise bad(f"clock_offset and/or cross_calibration (and coil_maps), not {', '.join(unknown)}")
-        if "coil_maps" in items and not {"clock_offset", "cross_calibration"} & set(items):
-            raise bad("coil_maps is estimated with clock_offset or cross_calibration, not alone")
-        return list(dict.fromkeys(items))
+        return check_refine(value, where)
     if key == "reference_time":
         if value is None or value == "first_readout":
             return None
@@ -294,6 +285,24 @@ def _check(key: str, value: Any, where: str, base: Path | None) -> Any:
             raise bad("one of " + ", ".join(_CHOICES[key]))
         return value.lower()
     raise ConfigError(f"{where}: unknown key '{key}'")  # pragma: no cover - filtered earlier
+
+
+def check_refine(value: Any, where: str) -> list[str]:
+    """The ``refine`` key's value (a list or a comma-separated string of :data:`REFINABLE`),
+    lower case, each once; ``where`` names the source in the error."""
+    def bad(expected: str) -> ConfigError:
+        return ConfigError(f"{where}: key 'refine': expected {expected}, got {value!r}")
+
+    items = value.split(",") if isinstance(value, str) else list(value) if isinstance(value, tuple) else value
+    if not isinstance(items, list) or not all(isinstance(v, str) for v in items):
+        raise bad(f"a list (or comma-separated string) of {', '.join(REFINABLE)}")
+    items = [v.strip().lower() for v in items if v.strip()]
+    unknown = [v for v in items if v not in REFINABLE]
+    if unknown:
+        raise bad(f"clock_offset and/or cross_calibration (and coil_maps), not {', '.join(unknown)}")
+    if "coil_maps" in items and not {"clock_offset", "cross_calibration"} & set(items):
+        raise bad("coil_maps is estimated with clock_offset or cross_calibration, not alone")
+    return list(dict.fromkeys(items))
 
 
 def _check_names(kwargs: dict[str, Any], source: str) -> None:
@@ -401,9 +410,20 @@ def load_config(path: str | os.PathLike[str], overrides: dict[str, Any] | None =
         raise ConfigError(f"{path}: this is a batch file (it has 'jobs'); use 'mocorecon batch'")
     base = path.resolve().parent
     merged = dict(data)  # file values resolve against base in config_from_dict
-    for k, v in (overrides or {}).items():
-        merged[k] = _resolve(k, v, Path.cwd())
+    merged.update(_checked_overrides(overrides))
     return config_from_dict(merged, source=str(path), base=base, config_file=path)
+
+
+def _checked_overrides(overrides: dict[str, Any] | None) -> dict[str, Any]:
+    """The overrides (``--set`` and the flags), paths resolved against the current directory,
+    each checked on its own first: an error names the command line, not the YAML file."""
+    out = {}
+    for k, v in (overrides or {}).items():
+        if not isinstance(k, str) or _field_name(k) not in _FIELDS:
+            raise ConfigError(f"command line: unknown key '{k}' (known keys: {', '.join(CONFIG_KEYS)})")
+        out[k] = _resolve(k, v, Path.cwd())
+        _check(k, out[k], "command line", Path.cwd())
+    return out
 
 
 def _resolve(key: str, value: Any, base: Path) -> Any:
@@ -448,6 +468,7 @@ def load_batch(path: str | os.PathLike[str], overrides: dict[str, Any] | None = 
         if not isinstance(key, str) or _field_name(key) not in _FIELDS:
             raise ConfigError(f"{path}: defaults: unknown key '{key}' (known keys: {', '.join(CONFIG_KEYS)})")
         _check(key, value, f"{path}: defaults", base)
+    checked = _checked_overrides(overrides)
     jobs = data["jobs"]
     if not isinstance(jobs, list) or not jobs:
         raise ConfigError(f"{path}: key 'jobs': expected a non-empty list")
@@ -463,9 +484,7 @@ def load_batch(path: str | os.PathLike[str], overrides: dict[str, Any] | None = 
         if name in names:
             raise ConfigError(f"{where}: duplicate job name '{name}'")
         names.add(name)
-        merged = {**defaults, **job}  # resolved against the batch file's folder below
-        for k, v in (overrides or {}).items():
-            merged[k] = _resolve(k, v, Path.cwd())
+        merged = {**defaults, **job, **checked}  # the file's values resolved against its folder below
         try:
             out.append(BatchJob(name, config_from_dict(merged, source=where, base=base, require_output=True,
                                                        config_file=path)))
