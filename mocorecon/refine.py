@@ -87,7 +87,9 @@ phase; the NUFFT's derivative in its sample positions is
   only those near the moves) or over every one (the image fitted at a better theta predicts
   the unmoved ones better too): either set may pass (the first needs 2 readouts), each with
   ``x`` fitted by CG to a relative
-  residual of :data:`_HELD_OUT_TOLERANCE` (at most :data:`_HELD_OUT_ITERATIONS`). Bounds:
+  residual of :data:`_HELD_OUT_TOLERANCE` (at most :data:`_HELD_OUT_ITERATIONS`). When neither
+  passes but z exceeds :data:`_MORE_FOLDS_Z`, four folds (other offsets of every 10th readout)
+  are pooled and tested once more (:func:`_held_out_test`; small scans). Bounds:
   +-5 deg and +-5 mm on ``dX``, +-0.5 s on the clock. A refined X with any parameter within
   95% of its bound goes back to its start (likewise the clock), and the rest is tested alone (``residual.at_bound``,
   ``reset_to_start``, ``path_result``): the box stopped a path, the data found no minimum there
@@ -114,7 +116,7 @@ from __future__ import annotations
 import copy
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -180,6 +182,10 @@ _HELD_OUT_ITERATIONS = 24
 #: (converged 4.73; 16 plain iterations 4.00, 24: 4.49); 32^3 14% / 10% -> 11% / 7%, z 4.32 ->
 #: 4.30 (4.21); 64^3 1.4% / 1.2% -> 1.8% / 1.9%, z 6.36 -> 6.41 (6.40); the check 2-7% longer.
 _HELD_OUT_PRECONDITION = True
+#: The held-out test runs :data:`_HELD_OUT_FOLDS` folds in all, pooled, when neither set of the
+#: first passes but the larger z exceeds this (docs/refinement.md, "The held-out test's further folds").
+_MORE_FOLDS_Z = 1.5
+_HELD_OUT_FOLDS = 4
 #: finufft tolerance of the model's predictions (the residual, its gradient and curvature):
 #: measured on the validation case, 1e-4 instead of 1e-6 (complex64's floor, about 3e-6 here)
 #: makes the refinement 11% faster (three paired runs: 9.2 against 10.4 s) and moves X by
@@ -238,6 +244,10 @@ class RefinementResult:
     residual : dict
         Held-out relative residual before and after; training residual history.
     timings_s : dict
+    model_maps : dict
+        Through the pipeline: how the maps of the model were estimated.
+
+    Unpacks as ``X, clock_offset_s = result`` (the values to use).
     """
 
     cross_calibration: np.ndarray
@@ -252,6 +262,11 @@ class RefinementResult:
     joint_maps: dict[str, Any] = field(default_factory=dict)
     residual: dict[str, Any] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
+    model_maps: dict[str, Any] = field(default_factory=dict)
+
+    def __iter__(self) -> Iterator[Any]:
+        """``X, clock_offset_s = result``: the values to use."""
+        return iter((self.cross_calibration, self.clock_offset_s))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (for the sidecar)."""
@@ -261,7 +276,8 @@ class RefinementResult:
                 **({"joint_maps": self.joint_maps} if self.joint_maps else {}), "residual": self.residual,
                 "timings_s": self.timings_s,
                 "cross_calibration_used": self.cross_calibration.tolist(),
-                "clock_offset_used_s": self.clock_offset_s}
+                "clock_offset_used_s": self.clock_offset_s,
+                **({"model_maps": self.model_maps} if self.model_maps else {})}
 
 
 def _rigid(theta: Tensor) -> Tensor:
@@ -941,6 +957,15 @@ def _paired_zs(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Ten
                tested: list[np.ndarray | None]) -> tuple[float, float, list[tuple[float, int]]]:
     """:func:`_paired_z` over several sets of readouts ``tested`` from the same two fits: returns
     (relative held-out residual at a, at b, [(z, readouts tested) for each set])."""
+    fold = _held_out_fold(prob_a, theta_a, prob_b, theta_b, train, m_tr, hold, m_ho, lam)
+    return _pooled_test([fold], [[keep] for keep in tested])
+
+
+def _held_out_fold(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Tensor, train: Tensor,
+                   m_tr: Tensor, hold: Tensor, m_ho: Tensor, lam: float) -> dict[str, Any]:
+    """One fold of the held-out test (:func:`_paired_z`): x fitted on the training samples at a
+    and at b, and each held-out readout's residual (units of ``y`` squared): ``ra``, ``rb`` (h,),
+    ``norm`` (the held-out data's energy) and ``has`` (h,) bool, the readouts with samples."""
     with torch.no_grad():
         xa = prob_a.solve_x(theta_a, train, m_tr, None, lam, _HELD_OUT_ITERATIONS,
                             precondition=_HELD_OUT_PRECONDITION, tolerance=_HELD_OUT_TOLERANCE)
@@ -948,15 +973,70 @@ def _paired_zs(prob_a: _Problem, theta_a: Tensor, prob_b: _Problem, theta_b: Ten
         xb = prob_b.solve_x(theta_b, train, m_tr, None, lam, _HELD_OUT_ITERATIONS,
                             precondition=_HELD_OUT_PRECONDITION, tolerance=_HELD_OUT_TOLERANCE)
         rb = prob_b.residual_per_readout(theta_b, xb, hold, m_ho)
-    norm = prob_a.data_energy(hold, m_ho)
-    has = m_ho.any(1).numpy()
-    log_ratio = (torch.log(ra.clamp_min(1e-300)) - torch.log(rb.clamp_min(1e-300))).numpy()
+    return {"ra": ra.numpy(), "rb": rb.numpy(), "norm": prob_a.data_energy(hold, m_ho), "has": m_ho.any(1).numpy()}
+
+
+def _pooled_test(folds: list[dict[str, Any]], tested: list[list[np.ndarray | None]]
+                 ) -> tuple[float, float, list[tuple[float, int]]]:
+    """The paired statistic over the held-out readouts of every fold (:func:`_held_out_fold`)
+    pooled: ``tested[j][f]`` (bool over fold ``f``'s held-out readouts, or None: every one with
+    samples) is set ``j``. Returns (relative held-out residual at a, at b, over all the folds;
+    [(z, readouts tested) for each set])."""
+    norm = sum(f["norm"] for f in folds)
+    log_ratio = [np.log(np.clip(f["ra"], 1e-300, None)) - np.log(np.clip(f["rb"], 1e-300, None)) for f in folds]
     out = []
-    for keep in tested:
-        d = log_ratio[has if keep is None else keep & has]
+    for sets in tested:
+        d = np.concatenate([lr[f["has"] if keep is None else keep & f["has"]]
+                            for lr, f, keep in zip(log_ratio, folds, sets)])
         out.append((float(d.mean() / max(d.std(ddof=1) / math.sqrt(len(d)), 1e-300)) if len(d) > 1 else 0.0,
                     int(len(d))))
-    return float(ra.sum()) / norm, float(rb.sum()) / norm, out
+    return (float(sum(f["ra"].sum() for f in folds)) / norm, float(sum(f["rb"].sum() for f in folds)) / norm, out)
+
+
+def _held_out_test(prob: _Problem, theta0: Tensor, theta: Tensor, every: int, inside: Tensor, moved: np.ndarray,
+                   lam: float, z_pass: float) -> dict[str, Any]:
+    """The acceptance test of theta against theta0 on the full grid's problem ``prob``: the
+    held-out readouts are every ``every``-th (5, 15, 25, ... for 10), x fitted on the others'
+    samples ``inside`` (R, S) that stay in the grid's box at both (:meth:`_Problem.in_band`),
+    and the paired statistic (:func:`_paired_z`) over two sets: the held-out readouts the change
+    moves (``moved`` (R,) bool; needs 2) and every one. It passes when either set's z exceeds
+    ``z_pass`` and the held-out residual falls. When neither passes but the larger z exceeds
+    :data:`_MORE_FOLDS_Z`, :data:`_HELD_OUT_FOLDS` folds in all (other offsets of the same
+    spacing, each with x fitted on the rest) are pooled and tested once more.
+
+    Returns a dict: ``before``, ``after`` (relative held-out residuals), ``z`` (the larger),
+    ``z_moved``, ``n_moved``, ``z_all``, ``n_all`` (each set's z and readouts tested), ``passed``,
+    ``folds``, ``n_held`` (held-out readouts over the folds) and, with more folds, ``first_fold``
+    (the first's statistics, as the sidecar names them)."""
+    rows = torch.arange(inside.shape[0])
+    k = max(1, min(_HELD_OUT_FOLDS, every))
+    offsets = [(every // 2 + round(j * every / k)) % every for j in range(k)]  # 10: 5, then 7, 0, 3
+    folds: list[dict[str, Any]] = []
+    sets_moved: list[np.ndarray] = []
+    out: dict[str, Any] = {}
+
+    def run(fold_offsets: list[int]) -> None:
+        for offset in fold_offsets:
+            hold, train = rows[rows % every == offset], rows[rows % every != offset]
+            m_tr = prob.in_band([theta0, theta], train, inside[train])
+            m_ho = prob.in_band([theta0, theta], hold, inside[hold])
+            folds.append(_held_out_fold(prob, theta0, prob, theta, train, m_tr, hold, m_ho, lam))
+            sets_moved.append(moved[hold.numpy()])
+            out["n_held"] = out.get("n_held", 0) + int(len(hold))
+        before, after, ((z_moved, n_moved), (z_all, n_all)) = _pooled_test(folds, [sets_moved, [None] * len(folds)])
+        z = max(z_moved, z_all)
+        out.update(before=before, after=after, z=z, z_moved=z_moved, n_moved=n_moved, z_all=z_all, n_all=n_all,
+                   passed=after < before * (1 - 1e-3) and z > z_pass, folds=len(folds))
+
+    run(offsets[:1])
+    if not out["passed"] and out["z"] > _MORE_FOLDS_Z and k > 1:
+        # Inconclusive on one fold. The other folds' readouts trained theta (7 parameters
+        # against thousands of readouts: little optimism) but not their x (docs/refinement.md,
+        # "The held-out test's further folds").
+        out["first_fold"] = {"held_out_z_moved": out["z_moved"], "held_out_readouts_moved": out["n_moved"],
+                             "held_out_z_all": out["z_all"], "held_out_readouts_tested": out["n_all"]}
+        run(offsets[1:])
+    return out
 
 
 def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_times_s: Any, log_poses: Any,
@@ -1451,21 +1531,19 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     # image 0.0609 against 0.0568 with it); over all 128, z = 4.2. On the 24x24x16 case whose
     # clock the coarse grid cannot see, the other way round: z 2.2 over all, accepted over the
     # moved ones. On the seven captured validation cases both pass.
-    m_tr = full.in_band([theta0, theta], train, inside_f[train])
-    m_ho = full.in_band([theta0, theta], hold, inside_f[hold])
     with torch.no_grad():
         moved = _displacement_mm(full.motion(theta), full.motion(theta0)).numpy()  # (R,) every readout
     moved_rows = moved >= _HELD_OUT_MOVED_VOXELS * float(dv_full.min())
     n_moved = int(moved_rows.sum())
-    before, after, ((z_moved, n_tested_moved), (z_all, n_tested)) = _paired_zs(
-        full, theta0, full, theta, train, m_tr, hold, m_ho, lam, [moved_rows[hold.numpy()], None])
     # (the set of moved readouts needs 2 of them to have a scatter, else its z is 0; the set of
     # all of them can judge a change that moves none by a tenth of a voxel: measured, X 3 deg /
     # 3 mm off alone on the validation motion, seed 3, whose fix moves no readout that far)
-    z = max(z_moved, z_all)
-    lap("held_out_s")
+    test = _held_out_test(full, theta0, theta, holdout_every, inside_f, moved_rows, lam, held_out_z)
+    before, after, z = test["before"], test["after"], test["z"]
+    z_moved, n_tested_moved, z_all, n_tested = (test[k] for k in ("z_moved", "n_moved", "z_all", "n_all"))
     changed = bool((theta != theta0).any())
-    accepted = changed and after < before * (1 - 1e-3) and z > held_out_z
+    accepted = changed and test["passed"]
+    lap("held_out_s")
     th = (theta * torch.as_tensor(_SCALE)).numpy()
     X_ref = (_rigid(torch.as_tensor(th)) @ X0).numpy()
     clock_ref = float(clock_offset_s + th[0])
@@ -1482,7 +1560,8 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
         clock_search=clock_search,
         joint_maps=joint,
         residual={"held_out_before": before, "held_out_after": after, "held_out_z": z,
-                  "held_out_readouts": int(len(hold)), "held_out_readouts_tested": n_tested,
+                  "held_out_readouts": test["n_held"], "held_out_readouts_tested": n_tested,
+                  "held_out_folds": test["folds"], **{k: test[k] for k in ("first_fold",) if k in test},
                   "held_out_z_moved": z_moved, "held_out_readouts_moved": n_tested_moved, "held_out_z_all": z_all,
                   "readouts_moved": n_moved,
                   "training_history": history,

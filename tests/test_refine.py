@@ -321,6 +321,45 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
     assert ref["clock_offset_used_s"] == pytest.approx(used)
     assert side["motion"]["clock_offset_s"] == pytest.approx(used)
     assert np.allclose(np.loadtxt(xr), np.loadtxt(data / "xcal.txt"), atol=1e-9)
+    # the Python API on the same config: the same values, without writing anything
+    import mocorecon
+    from mocorecon.pipeline import load_config
+
+    cfg = load_config(data / "recon.yaml", overrides={"clock_offset": 12.44})
+    before = sorted(p.name for p in data.iterdir())
+    api = mocorecon.refine_calibration(cfg, refine=["clock_offset"])
+    X_api, clock_api = api  # unpacks as the values to use
+    assert clock_api == pytest.approx(ref["clock_offset_used_s"], abs=1e-9)
+    assert np.allclose(X_api, ref["cross_calibration_used"], atol=1e-12)
+    assert api.accepted == ref["accepted"] and api.refined["clock_offset_s"] == pytest.approx(
+        ref["refined"]["clock_offset_s"], abs=1e-9)
+    assert api.model_maps == ref["model_maps"]
+    assert sorted(p.name for p in data.iterdir()) == before
+
+
+def test_refine_calibration_api_forms_and_errors(still: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``mocorecon.refine_calibration``: a config (path, dict or ReconConfig) goes through the
+    pipeline; arrays go to the engine's function; a config without a log, or an unknown
+    parameter, is a one-line error naming the key."""
+    import mocorecon
+    import mocorecon.refine as MR
+    from mocorecon.errors import ConfigError
+
+    # no motion: nothing identifiable, the config's values come back
+    X_in = np.loadtxt(still / "xcal.txt")
+    res = mocorecon.refine_calibration(str(still / "recon.yaml"))
+    X, clock = res
+    assert not res.accepted and np.allclose(X, X_in, atol=1e-12) and clock == pytest.approx(12.5, abs=1e-12)
+    with pytest.raises(ConfigError, match=r"key 'refine'.*not focus"):
+        mocorecon.refine_calibration(still / "recon.yaml", refine=["focus"])
+    with pytest.raises(ConfigError, match=r"key 'tracking'.*needs a tracking log"):
+        mocorecon.refine_calibration({"kspace": str(still / "kspace.h5")})
+    # arrays: the engine's function, with the arguments as given
+    seen: dict[str, Any] = {}
+    monkeypatch.setattr(MR, "refine_calibration", lambda *a, **k: seen.update(args=a, kwargs=k) or "engine")
+    y = np.zeros((3, 2, 4), np.complex64)
+    assert mocorecon.refine_calibration(y, "k", refine=("clock_offset",)) == "engine"
+    assert seen["args"][0] is y and seen["args"][1] == "k" and seen["kwargs"] == {"refine": ("clock_offset",)}
 
 
 def _clock_only_refinement(tmp_path: Path, capsys: pytest.CaptureFixture[str], motion: str,
@@ -840,6 +879,59 @@ def test_held_out_statistics_over_two_sets_come_from_one_pair_of_fits(monkeypatc
     # the single-set form is the same statistic
     assert MR._paired_z(prob, theta0, prob, theta, train, mask[train], hold, mask[hold], 0.1, some)[2:] == \
         pytest.approx((z_some, n_some), rel=1e-6)
+
+
+@pytest.mark.parametrize(("first_mean", "folds"), [(0.5, 1), (0.12, 4), (0.02, 1)])
+def test_an_inconclusive_held_out_test_pools_more_folds(first_mean: float, folds: int,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Fold 1 (readouts 5, 15, ...) decides alone when its z passes or lies below
+    ``_MORE_FOLDS_Z``; between the two, ``_HELD_OUT_FOLDS`` folds (other offsets, each x fitted on
+    the rest) are pooled: the statistic is the one-sample t of every fold's log residual ratios
+    together (scipy), the moved set likewise."""
+    from scipy import stats
+
+    import mocorecon.refine as MR
+
+    R, S = 400, 3
+    gen = np.random.default_rng(3)
+    calls: list[tuple[np.ndarray, np.ndarray]] = []
+    ratios: dict[int, np.ndarray] = {}
+
+    def fake_fold(pa: Any, ta: Any, pb: Any, tb: Any, train: torch.Tensor, m_tr: torch.Tensor, hold: torch.Tensor,
+                  m_ho: torch.Tensor, lam: float) -> dict[str, Any]:
+        calls.append((train.numpy(), hold.numpy()))
+        mean = first_mean if len(calls) == 1 else 0.12
+        e = gen.standard_normal(len(hold))
+        # log(ra / rb) of each held-out readout, its z exactly mean / (0.4 / sqrt(n))
+        d = mean + 0.4 * (e - e.mean()) / e.std(ddof=1)
+        ratios[len(calls)] = d
+        rb = 1.0 + gen.random(len(hold))
+        return {"ra": rb * np.exp(d), "rb": rb, "norm": 10.0, "has": np.ones(len(hold), bool)}
+
+    monkeypatch.setattr(MR, "_held_out_fold", fake_fold)
+    monkeypatch.setattr(MR._Problem, "in_band", lambda self, thetas, rows, mask: mask)
+    moved = np.arange(R) % 3 == 0
+    theta0, theta = torch.zeros(7, dtype=torch.float64), torch.full((7,), 0.1, dtype=torch.float64)
+    out = MR._held_out_test(MR._Problem.__new__(MR._Problem), theta0, theta, 10, torch.ones(R, S, dtype=torch.bool),
+                            moved, 0.1, 3.0)
+    assert out["folds"] == len(calls) == folds
+    offsets = [int(h[0]) % 10 for _, h in calls]
+    assert offsets == [5, 7, 0, 3][:folds]
+    for train, hold in calls:  # every fold: its held-out readouts, x fitted on all the others
+        assert (hold % 10 == hold[0] % 10).all() and len(hold) == R // 10
+        assert np.array_equal(np.sort(np.concatenate([train, hold])), np.arange(R))
+    d = np.concatenate([ratios[i + 1] for i in range(folds)])
+    held = np.concatenate([h for _, h in calls])
+    assert out["z_all"] == pytest.approx(stats.ttest_1samp(d, 0.0).statistic, rel=1e-9)
+    assert out["z_moved"] == pytest.approx(stats.ttest_1samp(d[moved[held]], 0.0).statistic, rel=1e-9)
+    assert out["n_all"] == len(d) and out["n_held"] == len(held)
+    assert out["passed"] == (max(out["z_all"], out["z_moved"]) > 3.0 and out["after"] < out["before"])
+    z1 = stats.ttest_1samp(ratios[1], 0.0).statistic
+    if folds > 1:
+        assert out["first_fold"]["held_out_z_all"] == pytest.approx(z1, rel=1e-9)
+        assert MR._MORE_FOLDS_Z < z1 < 3.0 and out["passed"]  # inconclusive alone, significant pooled
+    else:
+        assert "first_fold" not in out and (z1 > 3.0 or z1 < MR._MORE_FOLDS_Z)
 
 
 def test_scan_vertex_is_the_parabolas_minimum_between_the_neighbours() -> None:

@@ -23,7 +23,7 @@ import logging
 import os
 import time
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,7 +59,7 @@ from ..kspace.cartesian import cartesian_kspace
 from ..kspace.trajectory import trajectory_kspace
 from ..motion.readout_motion import inplane_motion, motion_parameters, motion_summary, readout_motion
 from ..reconstruction import ReconOptions, reconstruct_samples
-from .config import ReconConfig, config_from_dict, load_config
+from .config import ReconConfig, check_refine, config_from_dict, load_config
 
 __all__ = ["reconstruct", "Reconstruction", "cross_calibration_for"]
 
@@ -449,7 +449,7 @@ def _held_pose_fraction(B: Tensor, opt: ReconOptions) -> float:
 def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarray | None, log_data: Any,
             X: np.ndarray, motion: Any, motion_cal: Any, grid: tuple[int, ...], dv: tuple[float, ...],
             matrix: tuple[int, ...], S0: Tensor, k_all: Tensor, acquired: Tensor, opt: ReconOptions,
-            progress: Callable[..., None] | None) -> tuple[np.ndarray, float, Any, dict[str, Any]]:
+            progress: Callable[..., None] | None) -> tuple[Any, Any, dict[str, Any]]:
     """Refine the clock offset and/or cross-calibration from the first volume (3D), then
     recompute every readout's motion with the result (see :mod:`mocorecon.refine`). The coil
     maps of the refinement's model come from a first recon of that volume with the same
@@ -501,7 +501,8 @@ def _refine(cfg: ReconConfig, raw: RawData, kspace: np.ndarray, whiten: np.ndarr
     model_maps = {**{k: first.stats["coil_maps"][k] for k in ("method", "calibration_readouts")
                      if k in first.stats["coil_maps"]}, "coil_mode": first.stats["coil_mode"],
                   "readouts_at_held_poses": round(held, 4)}
-    return res.cross_calibration, res.clock_offset_s, new, {**res.to_dict(), "model_maps": model_maps}
+    res.model_maps = model_maps
+    return res, new, res.to_dict()
 
 
 def reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *, write: bool = False,
@@ -564,9 +565,52 @@ def _collect_warnings(notes: list[str]) -> Iterator[None]:
         yield
 
 
+def refine_calibration(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *,
+                       refine: Sequence[str] | None = None,
+                       progress: Callable[[str, int, int, float], None] | None = None) -> Any:
+    """Refine a dataset's clock offset and/or cross-calibration from its k-space, as
+    ``mocorecon recon --refine`` does, without the final recon (nothing is written).
+
+    Parameters
+    ----------
+    config : ReconConfig, path or dict
+        As for :func:`reconstruct`; it needs a tracking log (``motion_correction`` on) and a 3D
+        scan.
+    refine : sequence of str, optional
+        Any of ``clock_offset``, ``cross_calibration`` (and ``coil_maps``); default: the
+        config's ``refine``, or both parameters when it has none.
+    progress : callable, optional
+        As for :func:`reconstruct`.
+
+    Returns
+    -------
+    mocorecon.refine.RefinementResult
+        ``cross_calibration`` (4, 4) ``patient_from_device`` and ``clock_offset_s`` (s) to use:
+        the refined values if the held-out test accepted them, else the config's; it unpacks
+        as ``X, clock_offset_s = refine_calibration(cfg)``. ``accepted``, ``refined``, ``delta``
+        and the rest are those of the sidecar's ``refinement``;
+        :func:`mocorecon.io.tracking.write_cross_calibration` writes X for later scans.
+    """
+    if isinstance(config, str | os.PathLike):
+        config = load_config(config)
+    elif isinstance(config, dict):
+        config = config_from_dict(config)
+    items = check_refine(list(refine), "refine_calibration(refine=...)") if refine is not None else \
+        (config.refine or ["clock_offset", "cross_calibration"])
+    cfg = dataclasses.replace(config, refine=items, refined_calibration_out=None)
+    if not cfg.motion_correction or cfg.tracking is None:
+        raise ConfigError(f"{cfg.source}: key 'tracking': calibration refinement needs a tracking log "
+                          "(and motion_correction on)")
+    notes: list[str] = []
+    with _collect_warnings(notes):
+        return _reconstruct(cfg, write=False, progress=progress, notes=notes, refine_only=True)
+
+
 def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *, write: bool,
-                 progress: Callable[[str, int, int, float], None] | None, notes: list[str]) -> Reconstruction:
-    """The work of :func:`reconstruct`; ``notes`` collects the sidecar's warnings."""
+                 progress: Callable[[str, int, int, float], None] | None, notes: list[str],
+                 refine_only: bool = False) -> Any:
+    """The work of :func:`reconstruct`; ``notes`` collects the sidecar's warnings. With
+    ``refine_only``, returns the calibration refinement's result instead (:func:`refine_calibration`)."""
     if isinstance(config, str | os.PathLike):
         config = load_config(config)
     elif isinstance(config, dict):
@@ -651,8 +695,11 @@ def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], 
     clock_used = cfg.clock_offset
     if cfg.refine and motion is not None:
         assert log_data is not None and X is not None
-        X, clock_used, motion, refinement = _refine(cfg, raw, kspace, whiten, log_data, X, motion, motion_cal, grid,
-                                                    dv, matrix, S0[None], k_all, acquired, opt, progress)
+        res, motion, refinement = _refine(cfg, raw, kspace, whiten, log_data, X, motion, motion_cal, grid, dv,
+                                          matrix, S0[None], k_all, acquired, opt, progress)
+        if refine_only:
+            return res
+        X, clock_used = res.cross_calibration, res.clock_offset_s
         if motion_cal is not None:  # the calibration readouts' motion, with the refined calibration
             motion_cal = readout_motion(raw.calib_time_s, log_data.times_s, log_data.poses, X,
                                         clock_offset_s=clock_used, reference_time_s=motion.t_ref_s,
