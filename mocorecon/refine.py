@@ -64,7 +64,7 @@ phase; the NUFFT's derivative in its sample positions is
   the same image; 90%, 3 coils, measured to lose the clock).
 - **Identifiability**: the curvature (Gauss-Newton, from the prediction's Jacobian) is
   computed at the start; only its directions that the data determine to better than
-  ``identifiable_std`` (0.5 deg / 0.5 mm / 5 ms) are refined, the others stay at their start.
+  ``identifiable_std`` (0.35 deg / 0.35 mm / 3.5 ms) are refined, the others stay at their start.
   That curvature is at fixed ``x``; the projected residual's (``x`` re-solved at every theta,
   :meth:`_Problem.reduced_curvature`) is lower, so each direction's uncertainty with ``x``
   free is larger (2.1-7.6x on the validation cases at 32^3 and 48^3): the sidecar reports both
@@ -708,6 +708,17 @@ def _anchored_scan(prob: _Problem, theta: Tensor, rows: Tensor, mask: Tensor, cl
     return scan, x
 
 
+def _noise_std(sigma2: float, curvature: Any) -> Any:
+    """The noise-only standard deviation (scaled units) along a direction of theta whose
+    Gauss-Newton curvature of the relative residual ``||E x - y||^2 / ||y||^2`` is ``curvature``
+    (``2 Re J^H J / ||y||^2``; scalar or array), with ``sigma2`` the noise variance per complex
+    sample in units of ``||y||^2`` (:meth:`_Problem.noise_variance`): the Fisher information
+    of complex Gaussian noise is ``2 Re J^H J / E|n|^2``, so the variance is ``sigma2 /
+    curvature``. (Up to session 24 it was ``2 sigma2 / curvature``, a sqrt(2) too large, with
+    ``identifiable_std`` 0.5 where it is now 0.35: the same selection.)"""
+    return np.sqrt(sigma2 / np.clip(curvature, 1e-300, None))
+
+
 def _clock_on_full_grid(prob: _Problem, theta: Tensor, x: Tensor, rows: Tensor, mask: Tensor, lam: float,
                         identifiable_std: float) -> dict[str, Any]:
     """The clock's identifiability (the sidecar's ``identifiable`` entry) on the full grid at
@@ -716,10 +727,10 @@ def _clock_on_full_grid(prob: _Problem, theta: Tensor, x: Tensor, rows: Tensor, 
     J = prob.jacobian(theta, x, rows, mask, [0])
     H = float(prob.gauss_newton(J, rows, mask)[0, 0])
     sigma2 = prob.noise_variance(theta, x, rows, mask)
-    std = math.sqrt(2 * sigma2 / max(H, 1e-300))
+    std = float(_noise_std(sigma2, H))
     Hp = float(prob.reduced_curvature(theta, x, rows, mask, [0], lam, J=J)[0, 0]) if std < identifiable_std else 0.0
     return {"direction": dict(zip(_NAMES, [1.0] + [0.0] * 6)), "curvature": H, "std_units": std,
-            "std_projected_units": math.sqrt(2 * sigma2 / max(Hp, 1e-300)), "grid": "full"}
+            "std_projected_units": float(_noise_std(sigma2, Hp)), "grid": "full"}
 
 
 #: The jointly estimated maps (``refine`` with ``coil_maps``): monomials of the logical
@@ -1047,7 +1058,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                        rotation_bound_deg: float = 5.0, translation_bound_mm: float = 5.0,
                        clock_bound_s: float = 0.5, outer_iterations: int = 4, coarse: int = 2,
                        coarse_iterations: int = 3,
-                       holdout_every: int = 10, identifiable_std: float = 0.5, lam: float = 1e-3,
+                       holdout_every: int = 10, identifiable_std: float = 0.35, lam: float = 1e-3,
                        clock_search_step_s: float = 0.02, held_out_z: float = 3.0, coil_energy: float = 0.95,
                        backend: str = "auto", progress: Any | None = None) -> RefinementResult:
     """Refine the clock offset and/or the cross-calibration of one 3D volume from its k-space.
@@ -1165,7 +1176,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
             H = prob.gauss_newton(J0, train, m_tr) if J0 is not None else np.zeros((0, 0))
             sigma2 = prob.noise_variance(theta, x_tr, train, m_tr)
             evals, evecs = np.linalg.eigh(H) if free else (np.zeros(0), np.zeros((0, 0)))
-            std = np.sqrt(2 * sigma2 / np.clip(evals, 1e-300, None))
+            std = _noise_std(sigma2, evals)
             # and only those along which a change within the bounds can be judged by the held-out
             # test (it moves at least 2 held-out readouts by a tenth of a voxel): the curvature is
             # the noise's verdict alone (measured on the outside data's moderate motion, up to 6.5
@@ -1186,7 +1197,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 c_proj = float(evecs[:, i] @ Hp @ evecs[:, i])
                 identifiable.append({"direction": dict(zip(_NAMES, np.round(basis[:, j], 4).tolist())),
                                      "curvature": float(evals[i]), "std_units": float(std[i]),
-                                     "std_projected_units": float(np.sqrt(2 * sigma2 / max(c_proj, 1e-300))),
+                                     "std_projected_units": float(_noise_std(sigma2, c_proj)),
                                      "held_out_readouts_reached": int(reach[i])})
             if progress is not None:
                 progress(f"refine: {int(keep.sum())} of {len(free)} directions identifiable")

@@ -934,6 +934,32 @@ def test_an_inconclusive_held_out_test_pools_more_folds(first_mean: float, folds
         assert "first_fold" not in out and (z1 > 3.0 or z1 < MR._MORE_FOLDS_Z)
 
 
+def test_noise_std_is_the_scatter_of_the_least_squares_estimate() -> None:
+    """``_noise_std`` from the refinement's own definitions (the Gauss-Newton curvature of the
+    relative residual, :meth:`_Problem.gauss_newton`, and the noise variance per complex sample
+    in units of ``||y||^2``) against the Monte Carlo scatter of the least-squares estimate of a
+    real parameter in complex Gaussian noise: ``y = a theta + n``."""
+    import mocorecon.refine as MR
+
+    gen = np.random.default_rng(7)
+    R, S, sigma, theta = 40, 8, 0.3, 0.7
+    a = torch.from_numpy(gen.standard_normal((1, R * S)) + 1j * gen.standard_normal((1, R * S))).to(torch.complex128)
+    rows, mask = torch.arange(R), torch.ones(R, S, dtype=torch.bool)
+    estimates, stds = [], []
+    for _ in range(400):
+        n = sigma / math.sqrt(2) * (gen.standard_normal(R * S) + 1j * gen.standard_normal(R * S))
+        y = a[0] * theta + torch.from_numpy(n)
+        prob = MR._Problem.__new__(MR._Problem)
+        prob.y = y.reshape(1, R, S)
+        est = float((a[0].conj() @ y).real / (a[0].abs() ** 2).sum())
+        H = prob.gauss_newton(a[None], rows, mask)[0, 0]  # J = d(a theta)/d theta = a: (f, C, K)
+        sigma2 = float(((y - a[0] * est).abs() ** 2).sum() / (y.abs() ** 2).sum()) / (R * S)
+        estimates.append(est)
+        stds.append(float(MR._noise_std(sigma2, H)))
+    assert np.std(estimates) == pytest.approx(np.mean(stds), rel=0.1)
+    assert np.mean(stds) == pytest.approx(sigma / math.sqrt(2 * float((a.abs() ** 2).sum())), rel=0.02)
+
+
 def test_scan_vertex_is_the_parabolas_minimum_between_the_neighbours() -> None:
     from mocorecon.refine import scan_vertex
 
