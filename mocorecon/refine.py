@@ -88,8 +88,8 @@ phase; the NUFFT's derivative in its sample positions is
   the unmoved ones better too): either set may pass (the first needs 2 readouts), each with
   ``x`` fitted by CG to a relative
   residual of :data:`_HELD_OUT_TOLERANCE` (at most :data:`_HELD_OUT_ITERATIONS`). When neither
-  passes but z exceeds :data:`_MORE_FOLDS_Z`, four folds (other offsets of every 10th readout)
-  are pooled and tested once more (:func:`_held_out_test`; small scans). Bounds:
+  passes but z exceeds :data:`_MORE_FOLDS_Z` (2), four folds (other offsets of every 10th
+  readout) are pooled and tested once more, at z > 3.5 (:func:`_held_out_test`; small scans). Bounds:
   +-5 deg and +-5 mm on ``dX``, +-0.5 s on the clock. A refined X with any parameter within
   95% of its bound goes back to its start (likewise the clock), and the rest is tested alone (``residual.at_bound``,
   ``reset_to_start``, ``path_result``): the box stopped a path, the data found no minimum there
@@ -183,8 +183,13 @@ _HELD_OUT_ITERATIONS = 24
 #: 4.30 (4.21); 64^3 1.4% / 1.2% -> 1.8% / 1.9%, z 6.36 -> 6.41 (6.40); the check 2-7% longer.
 _HELD_OUT_PRECONDITION = True
 #: The held-out test runs :data:`_HELD_OUT_FOLDS` folds in all, pooled, when neither set of the
-#: first passes but the larger z exceeds this (docs/refinement.md, "The held-out test's further folds").
-_MORE_FOLDS_Z = 1.5
+#: first passes but the larger z exceeds this; the pooled test then needs ``held_out_z`` plus
+#: :data:`_POOLED_Z_MARGIN`: theta was fitted to the other folds' readouts, which makes them look
+#: better than they are (docs/refinement.md, "The held-out test's further folds": measured in a
+#: null simulation, the false acceptance rate 0.055% with one fold, 0.13% pooled at 1.5 / 3,
+#: 0.065% at 2 / 3.5).
+_MORE_FOLDS_Z = 2.0
+_POOLED_Z_MARGIN = 0.5
 _HELD_OUT_FOLDS = 4
 #: finufft tolerance of the model's predictions (the residual, its gradient and curvature):
 #: measured on the validation case, 1e-4 instead of 1e-6 (complex64's floor, about 3e-6 here)
@@ -228,7 +233,7 @@ class RefinementResult:
         ``held_out_readouts_reached``: how many held-out readouts a change along it within the
         bounds moves by a tenth of a voxel (at least 2, or the held-out test could not judge it).
     not_identifiable : list of dict
-        The directions left at their start, with ``std_units`` (0.5 or more) or
+        The directions left at their start, with ``std_units`` (0.35, ``identifiable_std``, or more) or
         ``held_out_readouts_reached`` (fewer than 2) saying why.
     joint_maps : dict
         With ``coil_maps`` in ``refine``: the jointly estimated maps' model, their states, the
@@ -246,6 +251,9 @@ class RefinementResult:
     timings_s : dict
     model_maps : dict
         Through the pipeline: how the maps of the model were estimated.
+    warnings : list of str
+        Through :func:`mocorecon.refine_calibration` on a config: the warnings about the input
+        (the sidecar's ``warnings``).
 
     Unpacks as ``X, clock_offset_s = result`` (the values to use).
     """
@@ -263,6 +271,7 @@ class RefinementResult:
     residual: dict[str, Any] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
     model_maps: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
 
     def __iter__(self) -> Iterator[Any]:
         """``X, clock_offset_s = result``: the values to use."""
@@ -1013,7 +1022,8 @@ def _held_out_test(prob: _Problem, theta0: Tensor, theta: Tensor, every: int, in
     moves (``moved`` (R,) bool; needs 2) and every one. It passes when either set's z exceeds
     ``z_pass`` and the held-out residual falls. When neither passes but the larger z exceeds
     :data:`_MORE_FOLDS_Z`, :data:`_HELD_OUT_FOLDS` folds in all (other offsets of the same
-    spacing, each with x fitted on the rest) are pooled and tested once more.
+    spacing, each with x fitted on the rest) are pooled and tested once more, against ``z_pass
+    +`` :data:`_POOLED_Z_MARGIN`.
 
     Returns a dict: ``before``, ``after`` (relative held-out residuals), ``z`` (the larger),
     ``z_moved``, ``n_moved``, ``z_all``, ``n_all`` (each set's z and readouts tested), ``passed``,
@@ -1026,7 +1036,7 @@ def _held_out_test(prob: _Problem, theta0: Tensor, theta: Tensor, every: int, in
     sets_moved: list[np.ndarray] = []
     out: dict[str, Any] = {}
 
-    def run(fold_offsets: list[int]) -> None:
+    def run(fold_offsets: list[int], z_needed: float) -> None:
         for offset in fold_offsets:
             hold, train = rows[rows % every == offset], rows[rows % every != offset]
             m_tr = prob.in_band([theta0, theta], train, inside[train])
@@ -1037,16 +1047,16 @@ def _held_out_test(prob: _Problem, theta0: Tensor, theta: Tensor, every: int, in
         before, after, ((z_moved, n_moved), (z_all, n_all)) = _pooled_test(folds, [sets_moved, [None] * len(folds)])
         z = max(z_moved, z_all)
         out.update(before=before, after=after, z=z, z_moved=z_moved, n_moved=n_moved, z_all=z_all, n_all=n_all,
-                   passed=after < before * (1 - 1e-3) and z > z_pass, folds=len(folds))
+                   passed=after < before * (1 - 1e-3) and z > z_needed, folds=len(folds))
 
-    run(offsets[:1])
+    run(offsets[:1], z_pass)
     if not out["passed"] and out["z"] > _MORE_FOLDS_Z and k > 1:
         # Inconclusive on one fold. The other folds' readouts trained theta (7 parameters
         # against thousands of readouts: little optimism) but not their x (docs/refinement.md,
         # "The held-out test's further folds").
         out["first_fold"] = {"held_out_z_moved": out["z_moved"], "held_out_readouts_moved": out["n_moved"],
                              "held_out_z_all": out["z_all"], "held_out_readouts_tested": out["n_all"]}
-        run(offsets[1:])
+        run(offsets[1:], z_pass + _POOLED_Z_MARGIN)
     return out
 
 

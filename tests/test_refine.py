@@ -327,13 +327,13 @@ def test_refinement_records_its_outcome_in_the_sidecar(tmp_path_factory: pytest.
 
     cfg = load_config(data / "recon.yaml", overrides={"clock_offset": 12.44})
     before = sorted(p.name for p in data.iterdir())
-    api = mocorecon.refine_calibration(cfg, refine=["clock_offset"])
+    api = mocorecon.refine_calibration(cfg, refine="clock_offset")  # a string, as in the config
     X_api, clock_api = api  # unpacks as the values to use
     assert clock_api == pytest.approx(ref["clock_offset_used_s"], abs=1e-9)
     assert np.allclose(X_api, ref["cross_calibration_used"], atol=1e-12)
     assert api.accepted == ref["accepted"] and api.refined["clock_offset_s"] == pytest.approx(
         ref["refined"]["clock_offset_s"], abs=1e-9)
-    assert api.model_maps == ref["model_maps"]
+    assert api.model_maps == ref["model_maps"] and api.warnings == side["warnings"]
     assert sorted(p.name for p in data.iterdir()) == before
 
 
@@ -352,6 +352,8 @@ def test_refine_calibration_api_forms_and_errors(still: Path, monkeypatch: pytes
     assert not res.accepted and np.allclose(X, X_in, atol=1e-12) and clock == pytest.approx(12.5, abs=1e-12)
     with pytest.raises(ConfigError, match=r"key 'refine'.*not focus"):
         mocorecon.refine_calibration(still / "recon.yaml", refine=["focus"])
+    with pytest.raises(ConfigError, match=r"key 'refine'.*got \[\]"):
+        mocorecon.refine_calibration(still / "recon.yaml", refine=[])
     with pytest.raises(ConfigError, match=r"key 'tracking'.*needs a tracking log"):
         mocorecon.refine_calibration({"kspace": str(still / "kspace.h5")})
     # arrays: the engine's function, with the arguments as given
@@ -423,7 +425,7 @@ def test_refinement_finds_a_clock_the_coarse_grid_cannot_see(tmp_path: Path,
     ref = json.loads((tmp_path / "o.json").read_text())["refinement"]
     assert png.stat().st_size > 0  # accepted: the motion with the refined clock, and dashed with the initial one
     scan = ref["clock_search"]
-    assert scan["full_grid_std_units"] < 0.5  # identifiable on the full grid at the scan's choice
+    assert scan["full_grid_std_units"] < 0.35  # identifiable on the full grid at the scan's choice
     assert abs(scan["best_correction_s"] - 0.1) <= 0.02 + 1e-9
     assert [e["grid"] for e in ref["identifiable"]] == ["full"]
     assert ref["identifiable"][0]["direction"]["clock_offset_s"] == 1.0
@@ -881,13 +883,13 @@ def test_held_out_statistics_over_two_sets_come_from_one_pair_of_fits(monkeypatc
         pytest.approx((z_some, n_some), rel=1e-6)
 
 
-@pytest.mark.parametrize(("first_mean", "folds"), [(0.5, 1), (0.12, 4), (0.02, 1)])
+@pytest.mark.parametrize(("first_mean", "folds"), [(0.5, 1), (0.15, 4), (0.12, 1), (0.02, 1)])
 def test_an_inconclusive_held_out_test_pools_more_folds(first_mean: float, folds: int,
                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     """Fold 1 (readouts 5, 15, ...) decides alone when its z passes or lies below
     ``_MORE_FOLDS_Z``; between the two, ``_HELD_OUT_FOLDS`` folds (other offsets, each x fitted on
     the rest) are pooled: the statistic is the one-sample t of every fold's log residual ratios
-    together (scipy), the moved set likewise."""
+    together (scipy), the moved set likewise, judged at 3 + ``_POOLED_Z_MARGIN``."""
     from scipy import stats
 
     import mocorecon.refine as MR
@@ -925,7 +927,8 @@ def test_an_inconclusive_held_out_test_pools_more_folds(first_mean: float, folds
     assert out["z_all"] == pytest.approx(stats.ttest_1samp(d, 0.0).statistic, rel=1e-9)
     assert out["z_moved"] == pytest.approx(stats.ttest_1samp(d[moved[held]], 0.0).statistic, rel=1e-9)
     assert out["n_all"] == len(d) and out["n_held"] == len(held)
-    assert out["passed"] == (max(out["z_all"], out["z_moved"]) > 3.0 and out["after"] < out["before"])
+    needed = 3.0 if folds == 1 else 3.0 + MR._POOLED_Z_MARGIN
+    assert out["passed"] == (max(out["z_all"], out["z_moved"]) > needed and out["after"] < out["before"] * (1 - 1e-3))
     z1 = stats.ttest_1samp(ratios[1], 0.0).statistic
     if folds > 1:
         assert out["first_fold"]["held_out_z_all"] == pytest.approx(z1, rel=1e-9)

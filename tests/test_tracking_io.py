@@ -283,6 +283,11 @@ def test_xpace_lines_may_carry_fields_after_the_status(tmp_path):
     np.testing.assert_array_equal(log.frame_ids, [1, 2, 3, 5])
     assert log.n_missing == 1
     np.testing.assert_allclose(log.poses[:, 0, 3], [0.0, 1.0, 2.0, 4.0], atol=1e-12)  # relative to the initial pose
+    # a last line with fewer fields than the lines before it was cut off (its decision lost)
+    cut = XPACE_HEAD + "1 1000000 0 0 0 ( 0 0 0 ) 1 + 0 0 *\n2 1016667 1 0 0 ( 0 0 0 ) 1 + 0.5\n"
+    with pytest.warns(TrackingWarning, match=r"cut\.log:4: 13 fields where the lines before have 15.*truncated"):
+        log = read_tracking(_write(tmp_path, "cut.log", cut), "xpace")
+    assert list(log.frame_ids) == [1] and log.n_missing == 1
     with pytest.raises(InputError, match=r"short\.log:3: expected 'frame time_us .* got 11"):
         read_tracking(_write(tmp_path, "short.log", XPACE_HEAD + "1 1000000 0 0 0 ( 0 0 0 ) 1\n"), "xpace")
 

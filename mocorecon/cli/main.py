@@ -326,7 +326,7 @@ def _cmd_recon(args: argparse.Namespace, progress: Progress) -> int:
 
     ov = _overrides(args)
     if args.config is not None:
-        cfg = load_config(args.config, overrides=ov)
+        cfg = load_config(args.config, overrides=ov, overrides_source="command line")
     else:
         if "kspace" not in ov:
             raise ConfigError("recon: give a CONFIG.yaml or --kspace")
@@ -421,7 +421,7 @@ def _cmd_batch(args: argparse.Namespace, progress: Progress) -> int:
         scheduler_kwargs(args.scheduler)  # a malformed address is refused before anything runs
     t_batch = time.perf_counter()
     ov = dict(parse_override(s) for s in args.set)
-    jobs = load_batch(args.jobs_file, ov)
+    jobs = load_batch(args.jobs_file, ov, overrides_source="command line")
     results = _validate_batch(jobs)
     by_name = {job.name: job for job in jobs}
     todo = []

@@ -598,6 +598,7 @@ def _read_xpace(path: PathLike) -> TrackingLog:
     n_missing = 0
     content = list(_content_lines(lines))
     last_line_no = content[-1][0] if content else 0
+    widest = 0  # the most fields of a data line so far
     for line_no, line in content:
         where = f"{name}:{line_no}"
         if line.startswith("@"):
@@ -617,6 +618,9 @@ def _read_xpace(path: PathLike) -> TrackingLog:
                 f"{where}: data line before the initial pose line '@x y z ( qx qy qz ) q0'"
             )
         try:
+            if line_no == last_line_no and frames and len(tokens) < 15 <= widest:
+                # no decision where the lines before have one: cut off after the status
+                raise InputError(f"{where}: {len(tokens)} fields where the lines before have {widest}")
             sample = _parse_xpace_sample(tokens, where)
         except InputError as exc:
             if line_no != last_line_no or not frames:
@@ -625,6 +629,7 @@ def _read_xpace(path: PathLike) -> TrackingLog:
             warnings.warn(f"{exc}; dropped the truncated last line", TrackingWarning, stacklevel=3)
             n_missing += 1
             continue
+        widest = max(widest, len(tokens))
         if sample is None:
             n_missing += 1
             continue

@@ -389,7 +389,8 @@ def read_yaml(path: str | os.PathLike[str]) -> Any:
 _read_yaml = read_yaml
 
 
-def load_config(path: str | os.PathLike[str], overrides: dict[str, Any] | None = None) -> ReconConfig:
+def load_config(path: str | os.PathLike[str], overrides: dict[str, Any] | None = None, *,
+                overrides_source: str = "overrides") -> ReconConfig:
     """Load and validate a single-recon YAML config.
 
     Parameters
@@ -399,6 +400,8 @@ def load_config(path: str | os.PathLike[str], overrides: dict[str, Any] | None =
     overrides : dict, optional
         Keys that replace the file's values (``--set key=value``); relative paths in them
         resolve against the current directory.
+    overrides_source : str
+        What an error about an override names (the CLI: ``command line``).
     """
     path = Path(path)
     data = read_yaml(path)
@@ -410,19 +413,19 @@ def load_config(path: str | os.PathLike[str], overrides: dict[str, Any] | None =
         raise ConfigError(f"{path}: this is a batch file (it has 'jobs'); use 'mocorecon batch'")
     base = path.resolve().parent
     merged = dict(data)  # file values resolve against base in config_from_dict
-    merged.update(_checked_overrides(overrides))
+    merged.update(_checked_overrides(overrides, overrides_source))
     return config_from_dict(merged, source=str(path), base=base, config_file=path)
 
 
-def _checked_overrides(overrides: dict[str, Any] | None) -> dict[str, Any]:
+def _checked_overrides(overrides: dict[str, Any] | None, source: str) -> dict[str, Any]:
     """The overrides (``--set`` and the flags), paths resolved against the current directory,
-    each checked on its own first: an error names the command line, not the YAML file."""
+    each checked on its own first: an error names ``source`` (the command line), not the YAML file."""
     out = {}
     for k, v in (overrides or {}).items():
         if not isinstance(k, str) or _field_name(k) not in _FIELDS:
-            raise ConfigError(f"command line: unknown key '{k}' (known keys: {', '.join(CONFIG_KEYS)})")
+            raise ConfigError(f"{source}: unknown key '{k}' (known keys: {', '.join(CONFIG_KEYS)})")
         out[k] = _resolve(k, v, Path.cwd())
-        _check(k, out[k], "command line", Path.cwd())
+        _check(k, out[k], source, Path.cwd())
     return out
 
 
@@ -446,12 +449,14 @@ class BatchJob:
     error: str | None = None
 
 
-def load_batch(path: str | os.PathLike[str], overrides: dict[str, Any] | None = None) -> list[BatchJob]:
+def load_batch(path: str | os.PathLike[str], overrides: dict[str, Any] | None = None, *,
+               overrides_source: str = "overrides") -> list[BatchJob]:
     """Load a batch file: ``defaults`` (mapping) and ``jobs`` (list of mappings).
 
     A job whose keys are invalid is returned with its ``error`` set (``mocorecon batch``
     refuses the whole batch then, before the first job). Structural problems of the file
-    itself (no ``jobs``, wrong types, an invalid key in ``defaults``) raise :class:`ConfigError`.
+    itself (no ``jobs``, wrong types, an invalid key in ``defaults``) and an invalid override
+    (each checked on its own, named by ``overrides_source``) raise :class:`ConfigError`.
     """
     path = Path(path)
     data = read_yaml(path)
@@ -468,7 +473,7 @@ def load_batch(path: str | os.PathLike[str], overrides: dict[str, Any] | None = 
         if not isinstance(key, str) or _field_name(key) not in _FIELDS:
             raise ConfigError(f"{path}: defaults: unknown key '{key}' (known keys: {', '.join(CONFIG_KEYS)})")
         _check(key, value, f"{path}: defaults", base)
-    checked = _checked_overrides(overrides)
+    checked = _checked_overrides(overrides, overrides_source)
     jobs = data["jobs"]
     if not isinstance(jobs, list) or not jobs:
         raise ConfigError(f"{path}: key 'jobs': expected a non-empty list")

@@ -588,22 +588,27 @@ def refine_calibration(config: ReconConfig | str | os.PathLike[str] | dict[str, 
         ``cross_calibration`` (4, 4) ``patient_from_device`` and ``clock_offset_s`` (s) to use:
         the refined values if the held-out test accepted them, else the config's; it unpacks
         as ``X, clock_offset_s = refine_calibration(cfg)``. ``accepted``, ``refined``, ``delta``
-        and the rest are those of the sidecar's ``refinement``;
-        :func:`mocorecon.io.tracking.write_cross_calibration` writes X for later scans.
+        and the rest are those of the sidecar's ``refinement``, ``warnings`` the sidecar's
+        warnings; :func:`mocorecon.io.tracking.write_cross_calibration` writes X for later scans.
     """
     if isinstance(config, str | os.PathLike):
         config = load_config(config)
     elif isinstance(config, dict):
         config = config_from_dict(config)
-    items = check_refine(list(refine), "refine_calibration(refine=...)") if refine is not None else \
+    items = check_refine(refine, "refine_calibration(refine=...)") if refine is not None else \
         (config.refine or ["clock_offset", "cross_calibration"])
+    if not items:
+        raise ConfigError("refine_calibration(refine=...): key 'refine': expected clock_offset and/or "
+                          f"cross_calibration, got {refine!r}")
     cfg = dataclasses.replace(config, refine=items, refined_calibration_out=None)
     if not cfg.motion_correction or cfg.tracking is None:
         raise ConfigError(f"{cfg.source}: key 'tracking': calibration refinement needs a tracking log "
                           "(and motion_correction on)")
     notes: list[str] = []
     with _collect_warnings(notes):
-        return _reconstruct(cfg, write=False, progress=progress, notes=notes, refine_only=True)
+        res = _reconstruct(cfg, write=False, progress=progress, notes=notes, refine_only=True)
+    res.warnings = list(dict.fromkeys(notes))
+    return res
 
 
 def _reconstruct(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *, write: bool,
