@@ -1013,6 +1013,13 @@ def _pooled_test(folds: list[dict[str, Any]], tested: list[list[np.ndarray | Non
     return (float(sum(f["ra"].sum() for f in folds)) / norm, float(sum(f["rb"].sum() for f in folds)) / norm, out)
 
 
+def _fold(rows: Tensor, every: int, offset: int) -> tuple[Tensor, Tensor]:
+    """The held-out readouts ``rows % every == offset`` of ``rows`` (r,) and the others (the
+    training readouts of that fold)."""
+    held = rows % every == offset
+    return rows[held], rows[~held]
+
+
 def _held_out_test(prob: _Problem, theta0: Tensor, theta: Tensor, every: int, inside: Tensor, moved: np.ndarray,
                    lam: float, z_pass: float) -> dict[str, Any]:
     """The acceptance test of theta against theta0 on the full grid's problem ``prob``: the
@@ -1038,7 +1045,7 @@ def _held_out_test(prob: _Problem, theta0: Tensor, theta: Tensor, every: int, in
 
     def run(fold_offsets: list[int], z_needed: float) -> None:
         for offset in fold_offsets:
-            hold, train = rows[rows % every == offset], rows[rows % every != offset]
+            hold, train = _fold(rows, every, offset)
             m_tr = prob.in_band([theta0, theta], train, inside[train])
             m_ho = prob.in_band([theta0, theta], hold, inside[hold])
             folds.append(_held_out_fold(prob, theta0, prob, theta, train, m_tr, hold, m_ho, lam))
@@ -1135,8 +1142,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     free_all = ([0] if "clock_offset" in refine else []) + ([1, 2, 3, 4, 5, 6] if "cross_calibration" in refine else [])
     bounds = np.array([clock_bound_s / _SCALE[0]] + [rotation_bound_deg] * 3 + [translation_bound_mm] * 3)
     rows_all = torch.arange(R)
-    hold = rows_all[(rows_all % holdout_every) == holdout_every // 2]
-    train = rows_all[(rows_all % holdout_every) != holdout_every // 2]
+    hold, train = _fold(rows_all, holdout_every, holdout_every // 2)  # the held-out test's first fold
     theta0 = torch.zeros(7, dtype=f64)
     theta = theta0.clone()
     history: list[float] = []
