@@ -94,7 +94,7 @@ _MOTION_LIMITS = {"com_mf_mm": 0.75, "com_truth_mm": 2.0, "auto_minus_static": 0
 #: targets; rotation of X and time: the measured values with room, see their notes).
 _SUDDEN = {"fov_mm": (220.0, 220.0, 220.0), "motion": "sudden", "max_rotation_deg": 12.0, "max_translation_mm": 8.0,
            "n_coils": 6}
-_REFINE_LIMITS = {"refined_over_target": 1.0, "clock_error_ms": 10.0, "rejected": 0.0, "rotation_error_deg": 2.0,
+_REFINE_LIMITS = {"refined_over_target": 1.0, "clock_error_ms": 10.0, "rejected": 0.0, "rotation_error_deg": 0.5,
                   "time_ratio": 10.0}
 
 #: The full suite (about 3 minutes on 2 cores).
@@ -135,14 +135,13 @@ FULL: tuple[Scenario, ...] = (
     Scenario("refinement", "3D 32^3, three sudden moves of up to 12 deg / 8 mm; X given 3 deg / 3 mm off, "
              "the clock 100 ms off; --refine clock_offset,cross_calibration",
              {"matrix": (32, 32, 32), **_SUDDEN}, "refine", _REFINE_LIMITS,
-             note="rotation of X: target 0.5 deg met on this seed (measured 0.33 deg), not on others (0.60-1.50 "
-                  "deg on seeds 2, 3, 5) nor at 64^3 (1.36 deg: README); time: target 5x met in some runs "
-                  "(measured 4.7-6.0x, the plain recon 1.8-3.1 s); the image and clock limits are the issue's "
-                  "targets"),
+             note="the image, clock and X rotation limits are the issue's targets (X: measured 0.354 deg on this "
+                  "seed; not met on others, 0.59-1.27 deg on seeds 2, 3, 5, nor at 64^3, 1.36 deg: README); time: "
+                  "target 5x met in some runs (measured 4.7-6.0x, the plain recon 1.8-3.1 s), the limit 10x"),
     Scenario("refinement_48", "the refinement case at 48^3 (a longer scan: the coarse grid misses the moves)",
              {"matrix": (48, 48, 48), **_SUDDEN}, "refine", _REFINE_LIMITS,
-             note="rotation of X: target 0.5 deg met (measured 0.34 deg; the limit is the 32^3 case's); time: "
-                  "target 5x met in most runs (measured 3.8-5.4x); the image and clock limits are the issue's targets"),
+             note="the image, clock and X rotation limits are the issue's targets (X: measured 0.266 deg); time: "
+                  "target 5x met in most runs (measured 3.7-5.4x), the limit 10x"),
 )
 
 #: The quick suite (under 3 minutes; smaller grids, fewer scenarios). Its thresholds were set
