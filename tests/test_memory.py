@@ -63,7 +63,7 @@ def test_a_bound_below_the_minimum_is_refused_before_the_solve(moving: Path, tmp
                                                                capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "o.nii.gz"
     rc, err = one_line_error(["recon", moving / "recon.yaml", "--max-memory", "64M", "--out", out], capsys)
-    assert rc == 1 and "needs at least" in err and "64.0 MiB allowed" in err and "max_memory" in err
+    assert rc == 1 and "needs at least" in err and "64.0 MiB allowed (max_memory)" in err and "default" not in err
     assert not out.exists()
 
 

@@ -75,6 +75,19 @@ def test_epi_is_refused_with_a_clear_error(capsys) -> None:
     assert "EPI" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.skipif(not (TWIX / "gre.dat").exists(), reason="../shared/data/twix is absent")
+@pytest.mark.parametrize(("size", "says"), [(400_000, "no MeasYaps"), (1_300_000, "have no samples")])
+def test_a_truncated_twix_file_is_named_truncated(size: int, says: str, tmp_path: Path, capsys) -> None:
+    """Cut inside the header or inside the data: one line saying the file is truncated (not a
+    cut-off or a samples mismatch), nothing of twixtools' own printing on stdout."""
+    cut = tmp_path / "cut.dat"
+    cut.write_bytes((TWIX / "gre.dat").read_bytes()[:size])
+    assert main(["recon", "--kspace", str(cut), "--out", str(tmp_path / "o.nii.gz"), "-q"]) == 1
+    out, err = capsys.readouterr()
+    assert out == "" and len(err.strip().splitlines()) == 1
+    assert "cut.dat" in err and says in err and "truncated" in err and "Traceback" not in err
+
+
 # ------------------------------------------------------------------------------ synthetic twix
 
 

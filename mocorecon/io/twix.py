@@ -29,6 +29,8 @@ sampling (``alRegridMode`` other than none), which need their own processing ste
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 from collections import Counter
 from pathlib import Path
@@ -55,13 +57,19 @@ def _load(src: str) -> list[dict[str, Any]]:
     except ImportError:  # pragma: no cover - installed by scripts/install.sh
         raise InputError(f"{src}: a Siemens twix file; reading it needs the twixtools package "
                          "(pip install twixtools), or convert it with siemens_to_ismrmrd") from None
+    printed = io.StringIO()
     try:
-        meas = twixtools.read_twix(src, verbose=False, parse_pmu=False, parse_geometry=False)
+        with contextlib.redirect_stdout(printed):  # twixtools prints its warnings
+            meas = twixtools.read_twix(src, verbose=False, parse_pmu=False, parse_geometry=False)
     except Exception as exc:  # twixtools raises many kinds on broken files
         raise InputError(f"{src}: not a readable Siemens twix file ({type(exc).__name__}: {exc})") from None
     meas = [m for m in meas if isinstance(m, dict) and m.get("mdb") is not None]
     if not meas:
         raise InputError(f"{src}: the twix file holds no measurement")
+    said = " ".join(printed.getvalue().split())
+    if not meas[-1].get("hdr", {}).get("MeasYaps"):
+        raise InputError(f"{src}: the twix header has no MeasYaps (the file is truncated or its header unreadable"
+                         + (f"; twixtools: {said[:120]}" if said else "") + ")")
     return meas
 
 
@@ -169,6 +177,10 @@ def read_twix(path: str | os.PathLike[str], *, tick_s: float = 2.5e-3, kspace_si
 
     ns = {int(m.mdh.SamplesInScan) for m in img}
     nc = {int(m.mdh.UsedChannels) for m in img}
+    if 0 in ns or 0 in nc:
+        n_empty = sum(1 for m in img if int(m.mdh.SamplesInScan) == 0 or int(m.mdh.UsedChannels) == 0)
+        raise InputError(f"{where}: {n_empty} of {len(img)} imaging scans have no samples or channels (the file is "
+                         "truncated or corrupt)")
     pre = {int(m.mdh.CutOff.Pre) for m in img}
     post = {int(m.mdh.CutOff.Post) for m in img}
     if len(ns) > 1 or len(nc) > 1 or len(pre) > 1 or len(post) > 1:

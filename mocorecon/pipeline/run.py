@@ -228,7 +228,8 @@ def _check_raw(cfg: ReconConfig, raw: RawData, nd: int, grid: tuple[int, ...], u
         raise InputError(f"{cfg.kspace}: header: encoding[0].{field}: the reconstruction needs at least "
                          f"{format_bytes(need)} of memory (solve grid {'x'.join(map(str, grid))}, {coils} "
                          f"coils, one coil at a time), more than the {format_bytes(bound or 0)} allowed "
-                         "(max_memory, default 75% of the available memory)")
+                         + ("(max_memory)" if cfg.max_memory not in (None, "auto") else
+                            "(max_memory, default 75% of the available memory)"))
     return chunk
 
 
