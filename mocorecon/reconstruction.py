@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -72,6 +73,11 @@ LAMBDA_MOVING = 1e-2
 #: golden-angle kooshball with the ramp weights alone: corrected vs motion-free 0.051 (0.1:
 #: 0.061, 0.01: 0.15; 0.4: 0.056); with the spokes' direction shares too: 0.0485.
 LAMBDA_WEIGHTED = 0.2
+
+
+#: Warn when more than this fraction of the samples lie outside the grid's k-space box at their
+#: nominal (acquired) positions: a trajectory in the wrong units, or the wrong field of view.
+_NOMINAL_OUTSIDE_WARN = 0.25
 
 
 @dataclass
@@ -387,6 +393,12 @@ def reconstruct_samples(
     aug = augment_kspace(k_nom, B)
     inside = grid_box_mask(aug.k_rotated, dv) & valid
     dropped = int((valid & ~inside).sum())
+    outside_nominal = int((valid & ~grid_box_mask(k_nom, dv)).sum())
+    if outside_nominal > _NOMINAL_OUTSIDE_WARN * max(int(valid.sum()), 1):
+        # not motion (the rotated corners): the positions as acquired lie beyond the grid
+        warnings.warn(f"reconstruct: {outside_nominal} of {int(valid.sum())} samples lie outside the grid's k-space "
+                      "box as acquired (|k dv| > pi) and are dropped: check the trajectory's units "
+                      "(trajectory_units) and the encoded field of view", UserWarning, stacklevel=2)
     y = y_all[:, inside]  # (C, K)
     omega = to_rad_per_voxel(aug.k_rotated[inside], dv).T.contiguous()  # (nd, K)
     phi = aug.phi[inside]

@@ -1058,9 +1058,9 @@ def _held_out_test(prob: _Problem, theta0: Tensor, theta: Tensor, every: int, in
 
     run(offsets[:1], z_pass)
     if not out["passed"] and out["z"] > _MORE_FOLDS_Z and k > 1:
-        # Inconclusive on one fold. The other folds' readouts trained theta (7 parameters
-        # against thousands of readouts: little optimism) but not their x (docs/refinement.md,
-        # "The held-out test's further folds").
+        # Inconclusive on one fold. The other folds' readouts trained theta (not their x), which
+        # makes them look better than they are: hence the margin (docs/refinement.md, "The
+        # held-out test's further folds").
         out["first_fold"] = {"held_out_z_moved": out["z_moved"], "held_out_readouts_moved": out["n_moved"],
                              "held_out_z_all": out["z_all"], "held_out_readouts_tested": out["n_all"]}
         run(offsets[1:], z_pass + _POOLED_Z_MARGIN)
@@ -1570,6 +1570,8 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     z_moved, n_tested_moved, z_all, n_tested = (test[k] for k in ("z_moved", "n_moved", "z_all", "n_all"))
     changed = bool((theta != theta0).any())
     accepted = changed and test["passed"]
+    pooled = f", {test['folds']} folds pooled" if test["folds"] > 1 else ""
+    z_needed = held_out_z + (_POOLED_Z_MARGIN if test["folds"] > 1 else 0.0)
     lap("held_out_s")
     th = (theta * torch.as_tensor(_SCALE)).numpy()
     X_ref = (_rigid(torch.as_tensor(th)) @ X0).numpy()
@@ -1598,13 +1600,14 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                   "reason": (f"{' and '.join(reset)} left at the start ({', '.join(at_bound)} within "
                              f"{_NEAR_BOUND:.0%} of the bounds); " if at_bound else "") +
                             (f"accepted: lower held-out residual (z = {z_moved:.1f} over the {n_tested_moved} "
-                             f"held-out readouts the change moves, {z_all:.1f} over all {n_tested})" if accepted else
+                             f"held-out readouts the change moves, {z_all:.1f} over all {n_tested}{pooled})"
+                             if accepted else
                              "no change left to test" if not changed and at_bound else
                              "no identifiable direction" if not changed else
                              "rejected: held-out residual not significantly lower "
                              f"(z = {z_moved:.1f} over the {n_tested_moved} held-out readouts the change moves, "
-                             f"{z_all:.1f} over all {n_tested}; "
-                             f"neither > {held_out_z:g})")},
+                             f"{z_all:.1f} over all {n_tested}{pooled}; "
+                             f"neither > {z_needed:g})")},
         timings_s={**timings, "total_s": time.perf_counter() - t0},
     )
     return result

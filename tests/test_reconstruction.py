@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -248,3 +249,20 @@ def test_resample_maps_matches_analytic_coils() -> None:
     assert float((got - want)[inner].norm() / want[inner].norm()) < 5e-3
     assert math.isclose(float(resample_maps(maps, torch.eye(4), (dv,) * 3).sub(maps).abs().max()), 0.0,
                         abs_tol=1e-5)
+
+
+def test_samples_beyond_the_grid_as_acquired_are_dropped_with_a_warning(case_2d: dict) -> None:
+    """A trajectory in the wrong units (here: positions 3x too large) puts most samples outside
+    the grid's k-space box before any motion: they are dropped, counted and warned about; the
+    positions as given, and the motion's rotated corners, are not."""
+    N, dv = case_2d["N"], case_2d["dv"]
+    opts = ReconOptions(max_iterations=3)
+    with pytest.warns(UserWarning, match=r"samples lie outside the grid's k-space box as acquired.*trajectory_units"):
+        r = reconstruct_samples(case_2d["static"], case_2d["k"] * 3.0, matrix=(N, N), voxel_size_mm=(dv, dv),
+                                options=opts)
+    n = case_2d["k"].shape[0] * case_2d["k"].shape[1]
+    assert r.stats["dropped_samples"] > n // 2 and r.stats["dropped_samples"] + r.stats["kept_samples"] == n
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*as acquired.*")
+        reconstruct_samples(case_2d["moving"], case_2d["k"], matrix=(N, N), voxel_size_mm=(dv, dv),
+                            motion=case_2d["B"], options=opts)

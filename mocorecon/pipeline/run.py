@@ -61,7 +61,7 @@ from ..motion.readout_motion import inplane_motion, motion_parameters, motion_su
 from ..reconstruction import ReconOptions, reconstruct_samples
 from .config import ReconConfig, check_refine, config_from_dict, load_config
 
-__all__ = ["reconstruct", "Reconstruction", "cross_calibration_for"]
+__all__ = ["reconstruct", "refine_calibration", "Reconstruction", "cross_calibration_for"]
 
 log = logging.getLogger("mocorecon")
 
@@ -567,7 +567,7 @@ def _collect_warnings(notes: list[str]) -> Iterator[None]:
 
 
 def refine_calibration(config: ReconConfig | str | os.PathLike[str] | dict[str, Any], *,
-                       refine: Sequence[str] | None = None,
+                       refine: str | Sequence[str] | None = None,
                        progress: Callable[[str, int, int, float], None] | None = None) -> Any:
     """Refine a dataset's clock offset and/or cross-calibration from its k-space, as
     ``mocorecon recon --refine`` does, without the final recon (nothing is written).
@@ -577,8 +577,9 @@ def refine_calibration(config: ReconConfig | str | os.PathLike[str] | dict[str, 
     config : ReconConfig, path or dict
         As for :func:`reconstruct`; it needs a tracking log (``motion_correction`` on) and a 3D
         scan.
-    refine : sequence of str, optional
-        Any of ``clock_offset``, ``cross_calibration`` (and ``coil_maps``); default: the
+    refine : str or sequence of str, optional
+        Any of ``clock_offset``, ``cross_calibration`` (and ``coil_maps``), a list or a
+        comma-separated string as in the config; default: the
         config's ``refine``, or both parameters when it has none.
     progress : callable, optional
         As for :func:`reconstruct`.
