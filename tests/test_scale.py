@@ -52,6 +52,11 @@ def test_all_virtual_coils_is_the_identity_map(many_coils) -> None:
     a = reconstruct(cfg).image.abs()
     b = reconstruct({**cfg, "virtual_coils": 16}).image.abs()
     assert float((b - a).norm() / a.norm()) < 1e-2
+    # more virtual coils than the data have: every coil kept, and said so
+    with pytest.warns(UserWarning, match=r"virtual_coils 20 is more than the 16 coils"):
+        c = reconstruct({**cfg, "virtual_coils": 20, "iterations": 2})
+    assert c.stats["coil_compression"]["virtual_coils"] == 16
+    assert any("virtual_coils 20" in w for w in c.stats["warnings"])
 
 
 @pytest.mark.parametrize("kind", ["3d", "2d"])

@@ -296,6 +296,9 @@ def _compress_coils(kspace: np.ndarray, cfg: ReconConfig) -> tuple[np.ndarray, n
     want_n, want_e = int(cfg.virtual_coils or 0), float(cfg.coil_compression or 0.0)
     if (want_n <= 0 and want_e <= 0) or C <= 1:
         return kspace, None, {}
+    if want_n > C:
+        warnings.warn(f"{cfg.kspace}: virtual_coils {want_n} is more than the {C} coils of the data: "
+                      f"compressing to {C} (no compression)", UserWarning, stacklevel=2)
     y = torch.from_numpy(kspace)
     Uh, n, kept = svd_compression(y, coil_dim=1, virtual_coils=want_n, energy=want_e)  # (V, C)
     out = torch.einsum("vc,rcs->rvs", Uh, y).numpy()
