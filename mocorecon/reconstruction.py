@@ -397,8 +397,8 @@ def reconstruct_samples(
     if outside_nominal > _NOMINAL_OUTSIDE_WARN * max(int(valid.sum()), 1):
         # not motion (the rotated corners): the positions as acquired lie beyond the grid
         warnings.warn(f"reconstruct: {outside_nominal} of {int(valid.sum())} samples lie outside the grid's k-space "
-                      "box as acquired (|k dv| > pi) and are dropped: check the trajectory's units "
-                      "(trajectory_units) and the encoded field of view", UserWarning, stacklevel=2)
+                      "box as acquired (|k dv| > pi; the recon drops what stays outside it): check the "
+                      "trajectory's units (trajectory_units) and the encoded field of view", UserWarning, stacklevel=2)
     y = y_all[:, inside]  # (C, K)
     omega = to_rad_per_voxel(aug.k_rotated[inside], dv).T.contiguous()  # (nd, K)
     phi = aug.phi[inside]
