@@ -393,7 +393,7 @@ def reconstruct_samples(
     aug = augment_kspace(k_nom, B)
     inside = grid_box_mask(aug.k_rotated, dv) & valid
     dropped = int((valid & ~inside).sum())
-    outside_nominal = int((valid & ~grid_box_mask(k_nom, dv)).sum())
+    outside_nominal = dropped if B is None else int((valid & ~grid_box_mask(k_nom, dv)).sum())
     if outside_nominal > _NOMINAL_OUTSIDE_WARN * max(int(valid.sum()), 1):
         # not motion (the rotated corners): the positions as acquired lie beyond the grid
         warnings.warn(f"reconstruct: {outside_nominal} of {int(valid.sum())} samples lie outside the grid's k-space "

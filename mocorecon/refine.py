@@ -1034,8 +1034,9 @@ def _held_out_test(prob: _Problem, theta0: Tensor, theta: Tensor, every: int, in
 
     Returns a dict: ``before``, ``after`` (relative held-out residuals), ``z`` (the larger),
     ``z_moved``, ``n_moved``, ``z_all``, ``n_all`` (each set's z and readouts tested), ``passed``,
-    ``folds``, ``n_held`` (held-out readouts over the folds) and, with more folds, ``first_fold``
-    (the first's statistics, as the sidecar names them)."""
+    ``z_needed`` (the threshold it was judged at), ``folds``, ``n_held`` (held-out readouts over
+    the folds) and, with more folds, ``first_fold`` (the first's statistics, as the sidecar names
+    them)."""
     rows = torch.arange(inside.shape[0])
     k = max(1, min(_HELD_OUT_FOLDS, every))
     offsets = [(every // 2 + round(j * every / k)) % every for j in range(k)]  # 10: 5, then 7, 0, 3
@@ -1054,7 +1055,7 @@ def _held_out_test(prob: _Problem, theta0: Tensor, theta: Tensor, every: int, in
         before, after, ((z_moved, n_moved), (z_all, n_all)) = _pooled_test(folds, [sets_moved, [None] * len(folds)])
         z = max(z_moved, z_all)
         out.update(before=before, after=after, z=z, z_moved=z_moved, n_moved=n_moved, z_all=z_all, n_all=n_all,
-                   passed=after < before * (1 - 1e-3) and z > z_needed, folds=len(folds))
+                   passed=after < before * (1 - 1e-3) and z > z_needed, z_needed=z_needed, folds=len(folds))
 
     run(offsets[:1], z_pass)
     if not out["passed"] and out["z"] > _MORE_FOLDS_Z and k > 1:
@@ -1359,8 +1360,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                 best = (v_c, c, x_at[c]) if v_c <= float(v_l[i]) else (float(v_l[i]), c_i, x_at[c_i])
             clock_search_judge = "anchored" if anchored_j is not None else "fit per candidate"
             x_full_start = best[2]
-            theta = theta.clone()
-            theta[0] = best[1]
+            theta = _at_clock(theta, best[1])
             # The full grid's choice in a basin wider than the scan's step: the coarse grid cannot
             # resolve the clock there, so its steps hold it (the full grid's steps refine it).
             # Measured (docs/refinement.md, "The clock's plateau on the coarse grid"): on the
@@ -1386,7 +1386,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                     identifiable.append({**entry, "direction": dict(zip(_NAMES, np.round(e0, 4).tolist()))})
                     basis = np.concatenate([basis, e0[:, None]], axis=1)
                 else:
-                    theta[0] = theta0[0]
+                    theta = _at_clock(theta, float(theta0[0]))
                     x_full_start = None
                     clock_search["best_correction_s"] = 0.0
             x_tr = prob.solve_x(theta, train, m_tr, x_tr, lam, 10)
@@ -1571,7 +1571,6 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
     changed = bool((theta != theta0).any())
     accepted = changed and test["passed"]
     pooled = f", {test['folds']} folds pooled" if test["folds"] > 1 else ""
-    z_needed = held_out_z + (_POOLED_Z_MARGIN if test["folds"] > 1 else 0.0)
     lap("held_out_s")
     th = (theta * torch.as_tensor(_SCALE)).numpy()
     X_ref = (_rigid(torch.as_tensor(th)) @ X0).numpy()
@@ -1607,7 +1606,7 @@ def refine_calibration(kspace: Any, k_logical: Any, readout_times_s: Any, log_ti
                              "rejected: held-out residual not significantly lower "
                              f"(z = {z_moved:.1f} over the {n_tested_moved} held-out readouts the change moves, "
                              f"{z_all:.1f} over all {n_tested}{pooled}; "
-                             f"neither > {z_needed:g})")},
+                             f"neither > {test['z_needed']:g})")},
         timings_s={**timings, "total_s": time.perf_counter() - t0},
     )
     return result
